@@ -1,0 +1,1 @@
+"""Benchmarks behind the `mapdiffusion` console script: map denoising and downstream prediction."""

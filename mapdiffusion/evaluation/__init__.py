@@ -1,0 +1,1 @@
+"""Evaluation: an online-mapper error simulator, map metrics and classical smoothing baselines."""

@@ -1,0 +1,1 @@
+"""Reference models: QCNet-compatible map encoder, VectorNet and the predictors built on them."""

@@ -1,0 +1,1 @@
+"""Noise schedules, truncation and prediction parameterisations for map diffusion."""
