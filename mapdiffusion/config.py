@@ -1,0 +1,85 @@
+"""Configuration of :class:`~mapdiffusion.MapDiffusion`: frozen, JSON-serialisable, versioned with the weights."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from mapdiffusion.codecs import FeatureCodec, cartesian, codec_from_dict
+from mapdiffusion.denoisers import DenoiserConfig
+from mapdiffusion.schedules import BetaSchedule, Prediction
+
+
+@dataclass(frozen=True)
+class ScheduleConfig:
+    """The forward process: see :class:`~mapdiffusion.schedules.NoiseSchedule`."""
+
+    kind: str = BetaSchedule.LINEAR.value
+    num_train_timesteps: int = 1000
+    beta_start: float = 1e-4
+    beta_end: float = 2e-2
+    zero_terminal_snr: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "kind", BetaSchedule(self.kind).value)
+
+
+@dataclass(frozen=True)
+class MapDiffusionConfig:
+    """Everything that defines a map-diffusion model.
+
+    Args:
+        codec: maps physical features to the latent the denoiser works in.
+        denoiser: the core; its ``latent_dim`` is taken from the codec when left ``None``.
+        schedule: the forward process.
+        t_trunc: truncation step; training uses ``t ∈ [1, t_trunc]``, refinement starts there.
+            Choose it so that the noise at ``t_trunc`` (``σ = sqrt((1-ᾱ)/ᾱ)`` in latent units,
+            see :meth:`MapDiffusion.noise_scale`) matches the online map's error in latent units.
+        prediction: what the network predicts: ``"x0"`` (the paper's), ``"epsilon"`` or ``"v"``.
+        loss_reduction: ``"mean"`` — squared error summed over the D latent channels and averaged
+            over valid points; ``"sum"`` — summed over valid points and elements of each scene and
+            averaged over scenes (eq. 7 of the paper, whose scale grows with N).
+    """
+
+    codec: FeatureCodec = field(default_factory=cartesian)
+    denoiser: DenoiserConfig = field(default_factory=DenoiserConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    t_trunc: int = 50
+    prediction: str = Prediction.X0.value
+    loss_reduction: str = "mean"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "prediction", Prediction(self.prediction).value)
+        if self.loss_reduction not in ("mean", "sum"):
+            raise ValueError(f"loss_reduction must be 'mean' or 'sum', got {self.loss_reduction!r}")
+        latent = self.codec.latent_dim
+        if self.denoiser.latent_dim is None:
+            object.__setattr__(self, "denoiser", dataclasses.replace(self.denoiser, latent_dim=latent))
+        elif self.denoiser.latent_dim != latent:
+            raise ValueError(
+                f"denoiser.latent_dim={self.denoiser.latent_dim} does not match the codec's latent_dim={latent}"
+            )
+        if not 1 <= self.t_trunc <= self.schedule.num_train_timesteps:
+            raise ValueError(f"t_trunc must lie in [1, {self.schedule.num_train_timesteps}], got {self.t_trunc}")
+        if self.schedule.zero_terminal_snr and self.t_trunc == self.schedule.num_train_timesteps:
+            raise ValueError("t_trunc = T with a zero-terminal-SNR schedule starts from ᾱ = 0; truncate earlier")
+
+    def to_dict(self) -> dict:
+        return {
+            "codec": self.codec.to_dict(),
+            "denoiser": self.denoiser.to_dict(),
+            "schedule": dataclasses.asdict(self.schedule),
+            "t_trunc": self.t_trunc,
+            "prediction": self.prediction,
+            "loss_reduction": self.loss_reduction,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> MapDiffusionConfig:
+        data = dict(data)
+        return cls(
+            codec=codec_from_dict(data.pop("codec")),
+            denoiser=DenoiserConfig(**data.pop("denoiser")),
+            schedule=ScheduleConfig(**data.pop("schedule")),
+            **data,
+        )

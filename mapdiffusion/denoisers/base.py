@@ -1,0 +1,122 @@
+"""The forward contract every denoiser core follows, and its configuration."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+
+from mapdiffusion._validation import check_condition, check_finite, check_tensor, resolve_masks
+
+
+@dataclass(frozen=True)
+class DenoiserConfig:
+    """Configuration of a denoiser core; JSON-serialisable and saved with the weights.
+
+    Args:
+        kind: ``"unet1d"`` or ``"transformer"``.
+        latent_dim: ``D`` of the samples it denoises (the codec's latent size); ``None`` lets
+            :class:`~mapdiffusion.MapDiffusionConfig` fill it in from its codec.
+        hidden_dim: width of the point features.
+        depth: Transformer blocks, or residual blocks per U-Net level.
+        num_heads: attention heads (across elements, along points, to condition tokens).
+        cond_dim: width ``C`` of the condition tokens; 0 builds no condition path.
+        num_classes: number of element classes embedded (0: no class input).
+        channel_mult: U-Net width multipliers per level; ``len`` is the number of levels.
+        dropout: dropout rate inside the blocks.
+    """
+
+    kind: str = "transformer"
+    latent_dim: int | None = None
+    hidden_dim: int = 64
+    depth: int = 2
+    num_heads: int = 4
+    cond_dim: int = 0
+    num_classes: int = 0
+    channel_mult: tuple[int, ...] = field(default=(1, 2))
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "channel_mult", tuple(int(c) for c in self.channel_mult))
+        if self.kind not in ("unet1d", "transformer"):
+            raise ValueError(f"kind must be 'unet1d' or 'transformer', got {self.kind!r}")
+        for name in ("latent_dim", "hidden_dim", "depth", "num_heads"):
+            if name == "latent_dim" and self.latent_dim is None:
+                continue
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class Denoiser(nn.Module):
+    """Base class: checks the inputs, then calls the core's ``_forward``.
+
+    A core predicts a *residual* that :class:`~mapdiffusion.MapDiffusion` adds to the identity
+    prediction, and its output layer starts at zero, so a freshly built refiner returns its input.
+
+    Shapes:
+        sample ``(B, N, P, D)``, timestep ``(B,)`` int, element_mask ``(B, N)`` bool, point_mask
+        ``(B, N, P)`` bool, cond ``(B, M, C)``, cond_mask ``(B, M)`` bool, element_class ``(B, N)``
+        int → ``(B, N, P, D)``. Invalid points of the output are zero.
+    """
+
+    def __init__(self, config: DenoiserConfig) -> None:
+        super().__init__()
+        if config.latent_dim is None:
+            raise ValueError("DenoiserConfig.latent_dim must be set to build a denoiser on its own")
+        self.config = config
+
+    def forward(
+        self,
+        sample: torch.Tensor,
+        timestep: torch.Tensor,
+        element_mask: torch.Tensor | None = None,
+        point_mask: torch.Tensor | None = None,
+        cond: torch.Tensor | None = None,
+        cond_mask: torch.Tensor | None = None,
+        element_class: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        d = self.config.latent_dim
+        check_tensor("sample", sample, 4, f"(B, N, P, D={d})")
+        b, n, p, dim = sample.shape
+        if dim != d:
+            raise ValueError(f"sample must have shape (B, N, P, D={d}), got D={dim}")
+        if p < 2:
+            raise ValueError(f"sample must have P >= 2 points per element, got P={p}")
+        if not isinstance(timestep, torch.Tensor) or timestep.shape != (b,) or timestep.is_floating_point():
+            raise ValueError(f"timestep must be an integer tensor of shape (B={b},), got {getattr(timestep, 'shape', timestep)}")
+        element_mask, point_mask = resolve_masks(sample, element_mask, point_mask)
+        cond, cond_mask = check_condition(cond, cond_mask, b, self.config.cond_dim, sample)
+        if element_class is not None:
+            if self.config.num_classes == 0:
+                raise ValueError("element_class was given but this denoiser was built with num_classes=0")
+            if element_class.shape != (b, n) or element_class.is_floating_point():
+                raise ValueError(f"element_class must be an integer tensor of shape (B, N) = {(b, n)}, got {tuple(element_class.shape)}")
+            valid_cls = element_class[element_mask]
+            if valid_cls.numel() and (int(valid_cls.min()) < 0 or int(valid_cls.max()) >= self.config.num_classes):
+                raise ValueError(f"element_class values must lie in [0, {self.config.num_classes})")
+            element_class = element_class.clamp(0, self.config.num_classes - 1)
+        check_finite("sample", sample, point_mask)
+        weight = next(self.parameters())
+        if sample.dtype != weight.dtype:
+            raise TypeError(f"sample has dtype {sample.dtype} but the denoiser's weights are {weight.dtype}")
+        if n == 0:
+            return sample.clone()
+        x = sample.masked_fill(~point_mask[..., None], 0.0)
+        out = self._forward(x, timestep, element_mask, point_mask, cond, cond_mask, element_class)
+        return out.masked_fill(~point_mask[..., None], 0.0)
+
+    def _forward(
+        self,
+        x: torch.Tensor,
+        t: torch.Tensor,
+        element_mask: torch.Tensor,
+        point_mask: torch.Tensor,
+        cond: torch.Tensor | None,
+        cond_mask: torch.Tensor | None,
+        element_class: torch.Tensor | None,
+    ) -> torch.Tensor:
+        raise NotImplementedError

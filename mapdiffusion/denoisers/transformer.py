@@ -1,0 +1,97 @@
+"""Transformer core: attention along the points of each element and across elements, adaLN-Zero."""
+
+from __future__ import annotations
+
+import torch
+from einops import rearrange
+from torch import nn
+
+from mapdiffusion.denoisers.base import Denoiser, DenoiserConfig
+from mapdiffusion.denoisers.layers import MaskedAttention, TimestepEmbedder, masked_mean, sinusoidal_embedding
+
+
+def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    return x * (1 + scale) + shift
+
+
+class MapBlock(nn.Module):
+    """One block: point attention within each element, element attention across the scene,
+    optional cross-attention to condition tokens, and an MLP — each sub-layer gated by adaLN-Zero.
+
+    The element step pools each element's points (masked mean), attends across elements with the
+    element mask and no positional encoding (permutation-equivariant), and broadcasts the result
+    back to the element's points. Condition tokens are read by the element tokens the same way.
+
+    Shapes:
+        x ``(B, N, P, H)``, c ``(B, H)`` step embedding → ``(B, N, P, H)``.
+    """
+
+    def __init__(self, dim: int, num_heads: int, cond_dim: int, dropout: float) -> None:
+        super().__init__()
+        self.has_cond = cond_dim > 0
+        n_sub = 4 if self.has_cond else 3
+        self.norms = nn.ModuleList([nn.LayerNorm(dim, elementwise_affine=False) for _ in range(n_sub)])
+        self.point_attn = MaskedAttention(dim, num_heads)
+        self.elem_attn = MaskedAttention(dim, num_heads)
+        self.cross_attn = MaskedAttention(dim, num_heads, kv_dim=cond_dim) if self.has_cond else None
+        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(4 * dim, dim))
+        self.ada = nn.Sequential(nn.SiLU(), nn.Linear(dim, 3 * n_sub * dim))
+        nn.init.zeros_(self.ada[1].weight)
+        nn.init.zeros_(self.ada[1].bias)
+
+    def forward(self, x, c, element_mask, point_mask, cond, cond_mask):
+        b, n, p, _ = x.shape
+        mods = rearrange(self.ada(c), "b (k three h) -> k three b 1 1 h", three=3, k=len(self.norms))
+        # along the ordered points of each element
+        shift, scale, gate = mods[0]
+        h = rearrange(_modulate(self.norms[0](x), shift, scale), "b n p h -> (b n) p h")
+        pm = rearrange(point_mask, "b n p -> (b n) p")
+        x = x + gate * rearrange(self.point_attn(h, h, pm), "(b n) p h -> b n p h", b=b)
+        # across the unordered elements of the scene
+        shift, scale, gate = mods[1]
+        e = masked_mean(_modulate(self.norms[1](x), shift, scale), point_mask, dim=2)
+        x = x + gate * self.elem_attn(e, e, element_mask)[:, :, None]
+        if self.cross_attn is not None:
+            shift, scale, gate = mods[3]
+            e = masked_mean(_modulate(self.norms[3](x), shift, scale), point_mask, dim=2)
+            if cond is not None:
+                x = x + gate * self.cross_attn(e, cond, cond_mask)[:, :, None]
+        shift, scale, gate = mods[2]
+        return x + gate * self.mlp(_modulate(self.norms[2](x), shift, scale))
+
+
+class TransformerDenoiser(Denoiser):
+    """Factorised map Transformer (DiT-style conditioning on the step, adaLN-Zero).
+
+    Point tokens get a sinusoidal encoding of their index along the element (the only ordered
+    axis) and, when configured, an embedding of the element class. Every gate and the output layer
+    start at zero, so a freshly built refiner returns its input exactly.
+    """
+
+    def __init__(self, config: DenoiserConfig) -> None:
+        super().__init__(config)
+        h = config.hidden_dim
+        self.inp = nn.Linear(config.latent_dim, h)
+        self.time = TimestepEmbedder(h)
+        self.class_emb = nn.Embedding(config.num_classes, h) if config.num_classes else None
+        self.blocks = nn.ModuleList(
+            [MapBlock(h, config.num_heads, config.cond_dim, config.dropout) for _ in range(config.depth)]
+        )
+        self.out_norm = nn.LayerNorm(h, elementwise_affine=False)
+        self.out_ada = nn.Sequential(nn.SiLU(), nn.Linear(h, 2 * h))
+        self.out = nn.Linear(h, config.latent_dim)
+        for layer in (self.out_ada[1], self.out):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
+
+    def _forward(self, x, t, element_mask, point_mask, cond, cond_mask, element_class):
+        b, n, p, _ = x.shape
+        h = self.inp(x) + sinusoidal_embedding(torch.arange(p, device=x.device), self.config.hidden_dim).to(x.dtype)
+        if self.class_emb is not None and element_class is not None:
+            h = h + self.class_emb(element_class)[:, :, None]
+        c = self.time(t)
+        for block in self.blocks:
+            h = block(h, c, element_mask, point_mask, cond, cond_mask)
+            h = h * point_mask[..., None].to(h.dtype)
+        shift, scale = rearrange(self.out_ada(c), "b (two h) -> two b 1 1 h", two=2)
+        return self.out(_modulate(self.out_norm(h), shift, scale))
