@@ -34,19 +34,26 @@ class MapDiffusionConfig:
         schedule: the forward process.
         t_trunc: truncation step; training uses ``t ∈ [1, t_trunc]``, refinement starts there.
             Choose it so that the noise at ``t_trunc`` (``σ = sqrt((1-ᾱ)/ᾱ)`` in latent units,
-            see :meth:`MapDiffusion.noise_scale`) matches the online map's error in latent units.
+            see :meth:`MapDiffusion.noise_scale`) matches the online map's error in latent units;
+            :meth:`~mapdiffusion.schedules.NoiseSchedule.timestep_for_noise` finds that step. The
+            default, 10 steps of the linear schedule, is ``σ ≈ 0.032``: about 1 m along x and 0.5 m
+            along y with the default Cartesian codec, the error scale of a typical online mapper.
         prediction: what the network predicts: ``"x0"`` (the paper's), ``"epsilon"`` or ``"v"``.
         loss_reduction: ``"mean"`` — squared error summed over the D latent channels and averaged
             over valid points; ``"sum"`` — summed over valid points and elements of each scene and
             averaged over scenes (eq. 7 of the paper, whose scale grows with N).
+        min_points: the fewest points an element may have. Polylines need 2 (a single point has
+            no direction, so P = 1 is refused by default); set 1 for set-valued inputs whose
+            "elements" are single vectors, such as the incoming edges of a polygon.
     """
 
     codec: FeatureCodec = field(default_factory=cartesian)
     denoiser: DenoiserConfig = field(default_factory=DenoiserConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
-    t_trunc: int = 50
+    t_trunc: int = 10
     prediction: str = Prediction.X0.value
     loss_reduction: str = "mean"
+    min_points: int = 2
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "prediction", Prediction(self.prediction).value)
@@ -59,6 +66,8 @@ class MapDiffusionConfig:
             raise ValueError(
                 f"denoiser.latent_dim={self.denoiser.latent_dim} does not match the codec's latent_dim={latent}"
             )
+        if self.min_points not in (1, 2):
+            raise ValueError(f"min_points must be 1 or 2, got {self.min_points}")
         if not 1 <= self.t_trunc <= self.schedule.num_train_timesteps:
             raise ValueError(f"t_trunc must lie in [1, {self.schedule.num_train_timesteps}], got {self.t_trunc}")
         if self.schedule.zero_terminal_snr and self.t_trunc == self.schedule.num_train_timesteps:
@@ -72,6 +81,7 @@ class MapDiffusionConfig:
             "t_trunc": self.t_trunc,
             "prediction": self.prediction,
             "loss_reduction": self.loss_reduction,
+            "min_points": self.min_points,
         }
 
     @classmethod

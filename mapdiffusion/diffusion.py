@@ -79,8 +79,11 @@ class MapDiffusion(nn.Module):
         check_tensor(name, x, 4, f"(B, N, P, D={d})")
         if x.shape[-1] != d:
             raise ValueError(f"{name} must have shape (B, N, P, D={d}) for the {self.codec.name} codec, got {tuple(x.shape)}")
-        if x.shape[2] < 2:
-            raise ValueError(f"{name} must have P >= 2 points per element, got P={x.shape[2]}")
+        if x.shape[2] < self.config.min_points:
+            raise ValueError(
+                f"{name} must have P >= {self.config.min_points} points per element, got P={x.shape[2]}"
+                + (" (a single point has no direction; set min_points=1 for set-valued inputs)" if x.shape[2] == 1 else "")
+            )
         element_mask, point_mask = resolve_masks(x, element_mask, point_mask)
         check_finite(name, x, point_mask)
         weight = next(self.denoiser.parameters())

@@ -104,7 +104,7 @@ def test_condition_nan(model):
 
 
 def test_single_point_elements_are_refused(model):
-    with pytest.raises(ValueError, match="P >= 2"):
+    with pytest.raises(ValueError, match="P >= 2 points per element, got P=1 .a single point has no direction"):
         model.refine(x(1, 4, 1, 2))
 
 

@@ -144,3 +144,10 @@ def test_padded_inputs_are_returned_untouched():
     online[1, 0, 15:] = float("nan")
     out = model.refine(online, point_mask=pm).refined
     assert torch.isnan(out[1, 0, 15:]).all() and torch.isfinite(out[pm]).all()
+
+
+def test_set_valued_inputs_with_min_points_one():
+    model = MapDiffusion(MapDiffusionConfig(codec=polar(), denoiser=DenoiserConfig(hidden_dim=16, depth=1), min_points=1))
+    x = torch.rand(3, 7, 1, 3)
+    assert torch.equal(model.refine(x).refined, x)
+    assert torch.isfinite(model.loss(x, x))

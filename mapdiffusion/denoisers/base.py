@@ -84,8 +84,8 @@ class Denoiser(nn.Module):
         b, n, p, dim = sample.shape
         if dim != d:
             raise ValueError(f"sample must have shape (B, N, P, D={d}), got D={dim}")
-        if p < 2:
-            raise ValueError(f"sample must have P >= 2 points per element, got P={p}")
+        if p < 1:
+            raise ValueError(f"sample must have P >= 1 points per element, got P={p}")
         if not isinstance(timestep, torch.Tensor) or timestep.shape != (b,) or timestep.is_floating_point():
             raise ValueError(f"timestep must be an integer tensor of shape (B={b},), got {getattr(timestep, 'shape', timestep)}")
         element_mask, point_mask = resolve_masks(sample, element_mask, point_mask)

@@ -1,1 +1,43 @@
-"""Reference models: QCNet-compatible map encoder, VectorNet and the predictors built on them."""
+"""Reference models: QCNet-compatible map encoder, VectorNet and the predictors built on them.
+
+Names load lazily (``torch_geometric`` is only imported when a model is first used).
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "AttentionLayer": "mapdiffusion.models.attention_layer",
+    "FourierEmbedding": "mapdiffusion.models.fourier_embedding",
+    "QCNetMapEncoder": "mapdiffusion.models.qcnet_map_encoder",
+    "relative_descriptors": "mapdiffusion.models.qcnet_map_encoder",
+    "map_to_heterodata": "mapdiffusion.models.map_heterodata",
+    "ElementEncoding": "mapdiffusion.models.map_heterodata",
+    "install_torch_cluster_shim": "mapdiffusion.models.torch_cluster_shim",
+    "uninstall_torch_cluster_shim": "mapdiffusion.models.torch_cluster_shim",
+    "wrap_angle": "mapdiffusion.models.angles",
+    "angle_between_2d_vectors": "mapdiffusion.models.angles",
+    "weight_init": "mapdiffusion.models.weight_init",
+    "DatasetVocabulary": "mapdiffusion.models.qcnet_vocab",
+    "dataset_vocabulary": "mapdiffusion.models.qcnet_vocab",
+    "ElementType": "mapdiffusion.models.qcnet_vocab",
+    "PointSide": "mapdiffusion.models.qcnet_vocab",
+    "PointType": "mapdiffusion.models.qcnet_vocab",
+    "PolygonIsIntersection": "mapdiffusion.models.qcnet_vocab",
+    "PolygonToPolygonType": "mapdiffusion.models.qcnet_vocab",
+    "PolygonType": "mapdiffusion.models.qcnet_vocab",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'mapdiffusion.models' has no attribute {name!r}")
+    return getattr(importlib.import_module(_EXPORTS[name]), name)
+
+
+def __dir__() -> list[str]:
+    return __all__

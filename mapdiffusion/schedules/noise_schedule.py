@@ -74,6 +74,20 @@ class NoiseSchedule(nn.Module):
         out = out.to(device=like.device, dtype=like.dtype)
         return out.reshape(out.shape + (1,) * (like.dim() - out.dim()))
 
+    def timestep_for_noise(self, sigma: float) -> int:
+        """The smallest step ``t >= 1`` whose scaled-state noise ``σ_t`` reaches ``sigma``.
+
+        This is how to choose ``t_trunc``: measure the online map's error in latent units (the
+        RMS per-coordinate error divided by the codec scale) and truncate where the diffusion noise
+        matches it. Returns ``T`` when even ``σ_T`` is smaller (or the last step with finite σ).
+        """
+        if not sigma >= 0:
+            raise ValueError(f"sigma must be a non-negative number, got {sigma!r}")
+        ab = self.alphas_cumprod[1:]
+        sig = ((1 - ab) / ab.clamp(min=1e-300)).sqrt()
+        hits = (sig >= sigma).nonzero()
+        return int(hits[0]) + 1 if len(hits) else self.num_train_timesteps
+
     def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """Draw from ``q(x_t | x_0)``: ``sqrt(ᾱ_t)·x_0 + sqrt(1 - ᾱ_t)·noise``.
 

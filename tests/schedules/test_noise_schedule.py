@@ -40,3 +40,15 @@ def test_scaled_state_matches_the_vp_state():
     xt = sched.add_noise(x0, eps, t)
     scaled = x0 + sched.sigma(t, like=x0) * eps
     torch.testing.assert_close(scaled * sched.alpha_bar(t, like=x0).sqrt(), xt)
+
+
+@given(st.sampled_from(list(BetaSchedule)), st.integers(2, 1000), st.floats(0.0, 2.0))
+def test_timestep_for_noise_is_the_first_step_reaching_sigma(kind, steps, sigma):
+    sched = NoiseSchedule(kind, steps)
+    t = sched.timestep_for_noise(sigma)
+    sig = sched.sigma(torch.arange(steps + 1))
+    assert 1 <= t <= steps
+    if sig[t] >= sigma:
+        assert t == 1 or sig[t - 1] < sigma
+    else:
+        assert t == steps and (sig[1:] < sigma).all()
