@@ -26,7 +26,9 @@ from mapdiffusion.synthetic import synthetic_batch
 def make_split(num_scenes: int, seed: int, severity: float):
     """Ground truth, simulated online map, element mask and classes as tensors."""
     gt = synthetic_batch(num_scenes, seed=seed)
-    online, online_mask, _ = simulate_online_map(gt.points, gt.element_mask, OnlineErrorConfig(severity=severity), rng=seed + 1)
+    online, online_mask, _ = simulate_online_map(
+        gt.points, gt.element_mask, OnlineErrorConfig(severity=severity), rng=seed + 1
+    )
     mask = gt.element_mask & online_mask
     classes = np.where(mask, gt.classes, 0)
     as_t = lambda a, dt=torch.float32: torch.as_tensor(np.asarray(a), dtype=dt)  # noqa: E731
@@ -50,14 +52,18 @@ def main() -> None:
     gt, online, mask, classes = make_split(768, seed=args.seed, severity=args.severity)
     gt_te, online_te, mask_te, classes_te = make_split(128, seed=args.seed + 10_000, severity=args.severity)
 
-    model = MapDiffusion(MapDiffusionConfig(
-        denoiser=DenoiserConfig(kind=args.core, hidden_dim=64, depth=1, num_classes=4),
-        t_trunc=10,
-    ))
+    model = MapDiffusion(
+        MapDiffusionConfig(
+            denoiser=DenoiserConfig(kind=args.core, hidden_dim=64, depth=1, num_classes=4),
+            t_trunc=10,
+        )
+    )
     # t_trunc: the noise of the truncated start should match the online map's own error (latent units)
     err_latent = ((model.codec.encode(online) - model.codec.encode(gt))[mask] ** 2).mean().sqrt()
-    print(f"online-map RMS error {float(err_latent):.4f} (latent units); diffusion noise at "
-          f"t_trunc={model.truncation.t_trunc}: {model.noise_scale():.4f}")
+    print(
+        f"online-map RMS error {float(err_latent):.4f} (latent units); diffusion noise at "
+        f"t_trunc={model.truncation.t_trunc}: {model.noise_scale():.4f}"
+    )
 
     opt = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=2e-3, total_steps=args.steps, pct_start=0.1)
@@ -80,8 +86,10 @@ def main() -> None:
     print(f"\nheld-out patches: {len(gt_te)}, elements: {int(mask_te.sum())}")
     print(f"per-point error of the online map : {before:.3f} m")
     print(f"per-point error of the refined map: {after:.3f} m")
-    print(f"refinement lowers the error by {100 * (before - after) / before:.1f} %"
-          f" (training took {time.perf_counter() - start:.0f} s)")
+    print(
+        f"refinement lowers the error by {100 * (before - after) / before:.1f} %"
+        f" (training took {time.perf_counter() - start:.0f} s)"
+    )
 
 
 if __name__ == "__main__":

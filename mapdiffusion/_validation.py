@@ -16,10 +16,14 @@ def check_tensor(name: str, x: object, rank: int, shape_text: str) -> torch.Tens
     return x
 
 
-def check_mask(name: str, mask: object, shape: tuple[int, ...], shape_text: str, device: torch.device) -> torch.Tensor:
+def check_mask(
+    name: str, mask: object, shape: tuple[int, ...], shape_text: str, device: torch.device
+) -> torch.Tensor:
     """``mask`` must be a bool tensor of exactly ``shape`` on ``device``."""
     if not isinstance(mask, torch.Tensor):
-        raise TypeError(f"{name} must be a bool torch.Tensor of shape {shape_text}, got {type(mask).__name__}")
+        raise TypeError(
+            f"{name} must be a bool torch.Tensor of shape {shape_text}, got {type(mask).__name__}"
+        )
     if mask.dtype != torch.bool:
         raise TypeError(f"{name} must have dtype torch.bool (True = valid), got {mask.dtype}")
     if tuple(mask.shape) != tuple(shape):

@@ -69,9 +69,13 @@ class MapDiffusionConfig:
         if self.min_points not in (1, 2):
             raise ValueError(f"min_points must be 1 or 2, got {self.min_points}")
         if not 1 <= self.t_trunc <= self.schedule.num_train_timesteps:
-            raise ValueError(f"t_trunc must lie in [1, {self.schedule.num_train_timesteps}], got {self.t_trunc}")
+            raise ValueError(
+                f"t_trunc must lie in [1, {self.schedule.num_train_timesteps}], got {self.t_trunc}"
+            )
         if self.schedule.zero_terminal_snr and self.t_trunc == self.schedule.num_train_timesteps:
-            raise ValueError("t_trunc = T with a zero-terminal-SNR schedule starts from ᾱ = 0; truncate earlier")
+            raise ValueError(
+                "t_trunc = T with a zero-terminal-SNR schedule starts from ᾱ = 0; truncate earlier"
+            )
 
     def to_dict(self) -> dict:
         return {

@@ -78,11 +78,17 @@ class MapDiffusion(nn.Module):
         d = self.codec.input_dim
         check_tensor(name, x, 4, f"(B, N, P, D={d})")
         if x.shape[-1] != d:
-            raise ValueError(f"{name} must have shape (B, N, P, D={d}) for the {self.codec.name} codec, got {tuple(x.shape)}")
+            raise ValueError(
+                f"{name} must have shape (B, N, P, D={d}) for the {self.codec.name} codec, got {tuple(x.shape)}"
+            )
         if x.shape[2] < self.config.min_points:
             raise ValueError(
                 f"{name} must have P >= {self.config.min_points} points per element, got P={x.shape[2]}"
-                + (" (a single point has no direction; set min_points=1 for set-valued inputs)" if x.shape[2] == 1 else "")
+                + (
+                    " (a single point has no direction; set min_points=1 for set-valued inputs)"
+                    if x.shape[2] == 1
+                    else ""
+                )
             )
         element_mask, point_mask = resolve_masks(x, element_mask, point_mask)
         check_finite(name, x, point_mask)
@@ -144,7 +150,9 @@ class MapDiffusion(nn.Module):
         else:
             check_tensor("target", target, 4, f"(B, N, P, D={self.codec.input_dim}) like online")
             if target.shape != online.shape:
-                raise ValueError(f"target must have the shape of online {tuple(online.shape)}, got {tuple(target.shape)}")
+                raise ValueError(
+                    f"target must have the shape of online {tuple(online.shape)}, got {tuple(target.shape)}"
+                )
             check_same("target", target, "online", online)
             check_finite("target", target, point_mask)
             z_target = self.codec.encode(target.masked_fill(~point_mask[..., None], 0.0))

@@ -42,7 +42,9 @@ class SamplerOutput:
 
 def _check_grid(x: torch.Tensor, timesteps: torch.Tensor, schedule: NoiseSchedule) -> list[int]:
     if timesteps.dim() != 1 or timesteps.numel() < 2:
-        raise ValueError(f"timesteps must be a 1-D grid of at least 2 steps, got shape {tuple(timesteps.shape)}")
+        raise ValueError(
+            f"timesteps must be a 1-D grid of at least 2 steps, got shape {tuple(timesteps.shape)}"
+        )
     grid = [int(t) for t in timesteps]
     if any(a <= b for a, b in zip(grid[:-1], grid[1:])):
         raise ValueError(f"timesteps must be strictly decreasing, got {grid}")

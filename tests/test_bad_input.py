@@ -8,7 +8,9 @@ from mapdiffusion import DenoiserConfig, MapDiffusion, MapDiffusionConfig
 
 @pytest.fixture(scope="module")
 def model():
-    return MapDiffusion(MapDiffusionConfig(denoiser=DenoiserConfig(hidden_dim=16, depth=1, cond_dim=3), t_trunc=10))
+    return MapDiffusion(
+        MapDiffusionConfig(denoiser=DenoiserConfig(hidden_dim=16, depth=1, cond_dim=3), t_trunc=10)
+    )
 
 
 def x(*shape):
@@ -53,7 +55,9 @@ def test_mask_dtype(model):
 def test_nan(model):
     bad = x(1, 4, 20, 2)
     bad[0, 2, 5, 1] = float("nan")
-    with pytest.raises(ValueError, match=r"online holds NaN or inf at valid entries, first at index \(0, 2, 5, 1\)"):
+    with pytest.raises(
+        ValueError, match=r"online holds NaN or inf at valid entries, first at index \(0, 2, 5, 1\)"
+    ):
         model.refine(bad)
 
 
@@ -104,7 +108,9 @@ def test_condition_nan(model):
 
 
 def test_single_point_elements_are_refused(model):
-    with pytest.raises(ValueError, match="P >= 2 points per element, got P=1 .a single point has no direction"):
+    with pytest.raises(
+        ValueError, match="P >= 2 points per element, got P=1 .a single point has no direction"
+    ):
         model.refine(x(1, 4, 1, 2))
 
 

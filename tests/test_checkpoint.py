@@ -10,7 +10,11 @@ from mapdiffusion.checkpoint import FORMAT_VERSION, read_metadata
 @pytest.mark.parametrize("kind", ["unet1d", "transformer"])
 def test_save_load_round_trip_is_bit_identical(tmp_path, kind):
     torch.manual_seed(0)
-    model = MapDiffusion(MapDiffusionConfig(codec=polar(), denoiser=DenoiserConfig(kind=kind, hidden_dim=16, depth=1), t_trunc=7))
+    model = MapDiffusion(
+        MapDiffusionConfig(
+            codec=polar(), denoiser=DenoiserConfig(kind=kind, hidden_dim=16, depth=1), t_trunc=7
+        )
+    )
     with torch.no_grad():
         for p in model.parameters():
             p.add_(torch.randn_like(p) * 0.01)
@@ -45,7 +49,9 @@ def test_newer_format_is_refused(tmp_path):
     path = tmp_path / "m.safetensors"
     model.save(path)
     meta = read_metadata(path)
-    meta.update(format="mapdiffusion", format_version=str(FORMAT_VERSION + 1), config=json.dumps(meta["config"]))
+    meta.update(
+        format="mapdiffusion", format_version=str(FORMAT_VERSION + 1), config=json.dumps(meta["config"])
+    )
     save_file(load_file(str(path)), str(path), metadata={k: str(v) for k, v in meta.items()})
     with pytest.raises(ValueError, match="newer than this library"):
         MapDiffusion.load(path)

@@ -44,7 +44,9 @@ def test_fresh_refiner_returns_its_input_bit_for_bit(kind, start):
 def test_the_denoiser_never_receives_the_target():
     model = _model()
     seen = []
-    hook = model.denoiser.register_forward_pre_hook(lambda mod, args, kwargs: seen.append((args, kwargs)), with_kwargs=True)
+    hook = model.denoiser.register_forward_pre_hook(
+        lambda mod, args, kwargs: seen.append((args, kwargs)), with_kwargs=True
+    )
     online = _map()
     for target in (_map(seed=1), _map(seed=2)):
         model.loss(online, target, generator=torch.Generator().manual_seed(0))
@@ -89,14 +91,18 @@ def test_loss_reductions_and_masking():
     summed.load_state_dict(model.state_dict())
     # "sum" = per-scene sum over valid points, averaged over scenes; "mean" = per valid point
     n_valid = (em[..., None].expand(2, 4, 20)).sum()
-    torch.testing.assert_close(summed.loss(online, target, element_mask=em, generator=g()), base * n_valid / 2)
+    torch.testing.assert_close(
+        summed.loss(online, target, element_mask=em, generator=g()), base * n_valid / 2
+    )
 
 
 def test_loss_trains_the_refiner_toward_the_target():
     from mapdiffusion.synthetic import synthetic_batch
 
     torch.manual_seed(0)
-    model = MapDiffusion(MapDiffusionConfig(denoiser=DenoiserConfig(kind="unet1d", hidden_dim=32, depth=1), t_trunc=5))
+    model = MapDiffusion(
+        MapDiffusionConfig(denoiser=DenoiserConfig(kind="unet1d", hidden_dim=32, depth=1), t_trunc=5)
+    )
     batch = synthetic_batch(32, seed=0)
     target, em = torch.tensor(batch.points), torch.tensor(batch.element_mask)
     online = target + torch.randn_like(target) * 0.3
@@ -130,7 +136,9 @@ def test_sample_returns_k_hypotheses_and_their_spread():
 
 def test_polar_codec_end_to_end():
     model = _model(codec=polar())
-    x = torch.stack([torch.rand(2, 3, 8) * 40, (torch.rand(2, 3, 8) - 0.5) * 6.2, (torch.rand(2, 3, 8) - 0.5) * 6.2], -1)
+    x = torch.stack(
+        [torch.rand(2, 3, 8) * 40, (torch.rand(2, 3, 8) - 0.5) * 6.2, (torch.rand(2, 3, 8) - 0.5) * 6.2], -1
+    )
     out = model.refine(x, num_steps=2).refined
     assert out.shape == x.shape and (out[..., 0] >= 0).all() and (out[..., 1:].abs() <= torch.pi).all()
     assert torch.isfinite(model.loss(x, x)).all()
@@ -147,7 +155,9 @@ def test_padded_inputs_are_returned_untouched():
 
 
 def test_set_valued_inputs_with_min_points_one():
-    model = MapDiffusion(MapDiffusionConfig(codec=polar(), denoiser=DenoiserConfig(hidden_dim=16, depth=1), min_points=1))
+    model = MapDiffusion(
+        MapDiffusionConfig(codec=polar(), denoiser=DenoiserConfig(hidden_dim=16, depth=1), min_points=1)
+    )
     x = torch.rand(3, 7, 1, 3)
     assert torch.equal(model.refine(x).refined, x)
     assert torch.isfinite(model.loss(x, x))

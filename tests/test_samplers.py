@@ -79,7 +79,9 @@ def test_ddpm_adds_the_posterior_variance():
     sched = NoiseSchedule("linear", 10, beta_start=0.1, beta_end=0.2)
     grid = torch.tensor([2, 1, 0])
     x0 = torch.zeros(20_000, 1, dtype=torch.float64)
-    states = ddpm(lambda x, t: x0, x0.clone(), grid, sched, generator=torch.Generator().manual_seed(0)).trajectory
+    states = ddpm(
+        lambda x, t: x0, x0.clone(), grid, sched, generator=torch.Generator().manual_seed(0)
+    ).trajectory
     ab1, ab2 = sched.alphas_cumprod[1], sched.alphas_cumprod[2]
     std = (((1 - ab1) / (1 - ab2) * (1 - ab2 / ab1)).sqrt() / ab1.sqrt()).item()
     assert abs(states[1].std().item() - std) < 5 * std / (2 * 20_000) ** 0.5

@@ -87,16 +87,22 @@ class Denoiser(nn.Module):
         if p < 1:
             raise ValueError(f"sample must have P >= 1 points per element, got P={p}")
         if not isinstance(timestep, torch.Tensor) or timestep.shape != (b,) or timestep.is_floating_point():
-            raise ValueError(f"timestep must be an integer tensor of shape (B={b},), got {getattr(timestep, 'shape', timestep)}")
+            raise ValueError(
+                f"timestep must be an integer tensor of shape (B={b},), got {getattr(timestep, 'shape', timestep)}"
+            )
         element_mask, point_mask = resolve_masks(sample, element_mask, point_mask)
         cond, cond_mask = check_condition(cond, cond_mask, b, self.config.cond_dim, sample)
         if element_class is not None:
             if self.config.num_classes == 0:
                 raise ValueError("element_class was given but this denoiser was built with num_classes=0")
             if element_class.shape != (b, n) or element_class.is_floating_point():
-                raise ValueError(f"element_class must be an integer tensor of shape (B, N) = {(b, n)}, got {tuple(element_class.shape)}")
+                raise ValueError(
+                    f"element_class must be an integer tensor of shape (B, N) = {(b, n)}, got {tuple(element_class.shape)}"
+                )
             valid_cls = element_class[element_mask]
-            if valid_cls.numel() and (int(valid_cls.min()) < 0 or int(valid_cls.max()) >= self.config.num_classes):
+            if valid_cls.numel() and (
+                int(valid_cls.min()) < 0 or int(valid_cls.max()) >= self.config.num_classes
+            ):
                 raise ValueError(f"element_class values must lie in [0, {self.config.num_classes})")
             element_class = element_class.clamp(0, self.config.num_classes - 1)
         check_finite("sample", sample, point_mask)

@@ -34,7 +34,9 @@ class MapBlock(nn.Module):
         self.point_attn = MaskedAttention(dim, num_heads)
         self.elem_attn = MaskedAttention(dim, num_heads)
         self.cross_attn = MaskedAttention(dim, num_heads, kv_dim=cond_dim) if self.has_cond else None
-        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(4 * dim, dim))
+        self.mlp = nn.Sequential(
+            nn.Linear(dim, 4 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(4 * dim, dim)
+        )
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(dim, 3 * n_sub * dim))
         nn.init.zeros_(self.ada[1].weight)
         nn.init.zeros_(self.ada[1].bias)
@@ -86,7 +88,9 @@ class TransformerDenoiser(Denoiser):
 
     def _forward(self, x, t, element_mask, point_mask, cond, cond_mask, element_class):
         b, n, p, _ = x.shape
-        h = self.inp(x) + sinusoidal_embedding(torch.arange(p, device=x.device), self.config.hidden_dim).to(x.dtype)
+        h = self.inp(x) + sinusoidal_embedding(torch.arange(p, device=x.device), self.config.hidden_dim).to(
+            x.dtype
+        )
         if self.class_emb is not None and element_class is not None:
             h = h + self.class_emb(element_class)[:, :, None]
         c = self.time(t)

@@ -72,14 +72,23 @@ class UNet1DDenoiser(Denoiser):
         self.downsample = nn.ModuleList()
         for lvl in range(len(widths)):
             w_in = widths[max(lvl - 1, 0)]
-            self.down.append(nn.ModuleList([blk(w_in if j == 0 else widths[lvl], widths[lvl]) for j in range(config.depth)]))
+            self.down.append(
+                nn.ModuleList(
+                    [blk(w_in if j == 0 else widths[lvl], widths[lvl]) for j in range(config.depth)]
+                )
+            )
             if lvl < self.levels:
                 self.downsample.append(nn.Conv1d(widths[lvl], widths[lvl], 3, stride=2, padding=1))
         self.up = nn.ModuleList()
         for lvl in reversed(range(self.levels)):
-            self.up.append(nn.ModuleList(
-                [blk(widths[lvl + 1] + widths[lvl] if j == 0 else widths[lvl], widths[lvl]) for j in range(config.depth)]
-            ))
+            self.up.append(
+                nn.ModuleList(
+                    [
+                        blk(widths[lvl + 1] + widths[lvl] if j == 0 else widths[lvl], widths[lvl])
+                        for j in range(config.depth)
+                    ]
+                )
+            )
         self.out_norm = ChannelNorm(widths[0])
         self.out = nn.Conv1d(widths[0], config.latent_dim, 1)
         nn.init.zeros_(self.out.weight)

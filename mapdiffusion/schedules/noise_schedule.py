@@ -54,7 +54,9 @@ class NoiseSchedule(nn.Module):
         if not isinstance(t, torch.Tensor) or t.dtype not in (torch.int32, torch.int64):
             raise TypeError(f"t must be an integer tensor, got {type(t).__name__} {getattr(t, 'dtype', '')}")
         if t.numel() and (int(t.min()) < 0 or int(t.max()) > self.num_train_timesteps):
-            raise ValueError(f"t must lie in [0, {self.num_train_timesteps}], got [{int(t.min())}, {int(t.max())}]")
+            raise ValueError(
+                f"t must lie in [0, {self.num_train_timesteps}], got [{int(t.min())}, {int(t.max())}]"
+            )
         return t.long()
 
     def alpha_bar(self, t: torch.Tensor, like: torch.Tensor | None = None) -> torch.Tensor:

@@ -53,6 +53,8 @@ class Truncation:
             ValueError: ``num_steps`` outside ``[1, t_trunc]``.
         """
         if not isinstance(num_steps, int) or not 1 <= num_steps <= self.t_trunc:
-            raise ValueError(f"num_steps must be an integer in [1, t_trunc={self.t_trunc}], got {num_steps!r}")
+            raise ValueError(
+                f"num_steps must be an integer in [1, t_trunc={self.t_trunc}], got {num_steps!r}"
+            )
         i = torch.arange(num_steps + 1, dtype=torch.float64)
         return torch.floor(self.t_trunc * (1 - i / num_steps) + 0.5).long()

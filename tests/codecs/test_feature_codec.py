@@ -51,7 +51,13 @@ def test_angle_wrap_is_explicit_at_plus_minus_pi():
     assert abs(float(moved[0, 1]) - (-math.pi + 0.01)) < 1e-9
 
 
-@given(st.lists(st.tuples(finite, finite, finite, finite, st.integers(0, 5), st.integers(0, 100)), min_size=1, max_size=10))
+@given(
+    st.lists(
+        st.tuples(finite, finite, finite, finite, st.integers(0, 5), st.integers(0, 100)),
+        min_size=1,
+        max_size=10,
+    )
+)
 def test_vectornet_round_trip_carries_attributes(rows):
     codec = vectornet(num_attributes=2)
     x = _t(rows)

@@ -96,7 +96,9 @@ def test_permuting_elements_permutes_the_output(variant):
     x, t, kw = _inputs(variant)
     perm = torch.tensor([3, 0, 4, 1, 2])
     out = model(x, t, **kw)
-    kw_p = {k: (v[:, perm] if k in ("element_mask", "point_mask", "element_class") else v) for k, v in kw.items()}
+    kw_p = {
+        k: (v[:, perm] if k in ("element_mask", "point_mask", "element_class") else v) for k, v in kw.items()
+    }
     out_p = model(x[:, perm], t, **kw_p)
     torch.testing.assert_close(out_p, out[:, perm], atol=1e-5, rtol=1e-5)
 

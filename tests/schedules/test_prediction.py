@@ -12,11 +12,19 @@ from mapdiffusion.schedules.prediction import (
 )
 
 
-@given(st.integers(1, 999), st.integers(0, 10_000), st.sampled_from(list(Prediction)), st.sampled_from(["linear", "squaredcos_cap_v2", "sigmoid"]))
+@given(
+    st.integers(1, 999),
+    st.integers(0, 10_000),
+    st.sampled_from(list(Prediction)),
+    st.sampled_from(["linear", "squaredcos_cap_v2", "sigmoid"]),
+)
 def test_to_x0_inverts_from_x0(t, seed, kind, schedule):
     sched = NoiseSchedule(schedule, 1000)
     g = torch.Generator().manual_seed(seed)
-    x0, eps = torch.randn(2, 5, 3, generator=g, dtype=torch.float64), torch.randn(2, 5, 3, generator=g, dtype=torch.float64)
+    x0, eps = (
+        torch.randn(2, 5, 3, generator=g, dtype=torch.float64),
+        torch.randn(2, 5, 3, generator=g, dtype=torch.float64),
+    )
     tt = torch.full((2,), t)
     ab = sched.alpha_bar(tt, like=x0)
     xt = sched.add_noise(x0, eps, tt)
@@ -27,7 +35,10 @@ def test_to_x0_inverts_from_x0(t, seed, kind, schedule):
 @given(st.floats(1e-4, 1 - 1e-4), st.integers(0, 10_000))
 def test_x0_eps_v_are_consistent(alpha_bar, seed):
     g = torch.Generator().manual_seed(seed)
-    x0, eps = torch.randn(50, generator=g, dtype=torch.float64), torch.randn(50, generator=g, dtype=torch.float64)
+    x0, eps = (
+        torch.randn(50, generator=g, dtype=torch.float64),
+        torch.randn(50, generator=g, dtype=torch.float64),
+    )
     ab = torch.tensor(alpha_bar, dtype=torch.float64)
     xt = ab.sqrt() * x0 + (1 - ab).sqrt() * eps
     v = v_from_x0_eps(x0, eps, ab)
