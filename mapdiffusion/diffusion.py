@@ -132,6 +132,7 @@ class MapDiffusion(nn.Module):
         cond_mask: torch.Tensor | None = None,
         element_class: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        noise: bool = True,
     ) -> torch.Tensor:
         """Diffusion loss of eq. 7: noise the *online* map at ``t ~ U[1, t_trunc]``, regress ``target``.
 
@@ -139,6 +140,10 @@ class MapDiffusion(nn.Module):
         ``target``), squared, summed over the latent channels and masked; see
         :class:`~mapdiffusion.MapDiffusionConfig` for the reduction. Without ``target`` the model
         learns to denoise toward the online map itself. The denoiser never receives ``target``.
+
+        With ``noise=False`` the same network is trained as a plain one-shot regressor: it sees the
+        online map itself at ``t = t_trunc`` — exactly what a deterministic one-step :meth:`refine`
+        gives it — the ablation that tells what the diffusion training adds.
 
         Returns:
             A scalar tensor (0 with a gradient path when no point is valid).
@@ -157,9 +162,13 @@ class MapDiffusion(nn.Module):
             check_finite("target", target, point_mask)
             z_target = self.codec.encode(target.masked_fill(~point_mask[..., None], 0.0))
         b = x.shape[0]
-        t = self.truncation.training_timesteps(b, generator=generator, device=x.device)
-        eps = torch.randn(z_online.shape, generator=generator, dtype=x.dtype).to(x.device)
-        x_scaled = z_online + self.schedule.sigma(t, like=z_online) * eps
+        if noise:
+            t = self.truncation.training_timesteps(b, generator=generator, device=x.device)
+            eps = torch.randn(z_online.shape, generator=generator, dtype=x.dtype).to(x.device)
+            x_scaled = z_online + self.schedule.sigma(t, like=z_online) * eps
+        else:
+            t = torch.full((b,), self.truncation.t_trunc, dtype=torch.long, device=x.device)
+            x_scaled = z_online
         x0_hat = self._x0_hat(x_scaled, t, element_mask, point_mask, cond, cond_mask, element_class)
         ab = self.schedule.alpha_bar(t, like=z_online)
         x_t = ab.sqrt() * x_scaled

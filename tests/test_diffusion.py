@@ -161,3 +161,16 @@ def test_set_valued_inputs_with_min_points_one():
     x = torch.rand(3, 7, 1, 3)
     assert torch.equal(model.refine(x).refined, x)
     assert torch.isfinite(model.loss(x, x))
+
+
+def test_regression_ablation_feeds_the_online_map_at_t_trunc():
+    model = _model()
+    seen = []
+    hook = model.denoiser.register_forward_pre_hook(lambda mod, args: seen.append(args), with_kwargs=False)
+    online = _map()
+    model.loss(online, online + 1.0, noise=False)
+    hook.remove()
+    sample, t = seen[0][0], seen[0][1]
+    assert t.tolist() == [model.truncation.t_trunc] * 2
+    ab = model.schedule.alpha_bar(t, like=online)
+    torch.testing.assert_close(sample, ab.sqrt() * model.codec.encode(online))
