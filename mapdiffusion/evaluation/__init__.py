@@ -3,7 +3,7 @@
 Everything here is numpy on one patch ``(N, P, 2)`` with an element mask ``(N,)`` or a batch.
 """
 
-from mapdiffusion.evaluation._checks import DEFAULT_CROP, Crop
+from mapdiffusion.evaluation._checks import DEFAULT_CROP, Crop, is_closed
 from mapdiffusion.evaluation.baselines import (
     Baseline,
     TuneResult,
@@ -52,6 +52,7 @@ __all__ = [
     "default_grid",
     "gaussian_smooth",
     "heading_error",
+    "is_closed",
     "masked_mean",
     "pairwise_chamfer",
     "per_point_l2",
