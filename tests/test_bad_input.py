@@ -134,3 +134,9 @@ def test_bad_start(model):
 def test_config_latent_dim_mismatch():
     with pytest.raises(ValueError, match="latent_dim=3 does not match the codec's latent_dim=2"):
         MapDiffusionConfig(denoiser=DenoiserConfig(latent_dim=3))
+
+
+def test_zero_elements_still_backpropagate(model):
+    loss = model.loss(x(2, 0, 20, 2))
+    loss.backward()
+    assert float(loss) == 0.0

@@ -109,8 +109,8 @@ class Denoiser(nn.Module):
         weight = next(self.parameters())
         if sample.dtype != weight.dtype:
             raise TypeError(f"sample has dtype {sample.dtype} but the denoiser's weights are {weight.dtype}")
-        if n == 0:
-            return sample.clone()
+        if n == 0:  # nothing to denoise, but keep a (zero) path to the weights so backward() works
+            return sample.clone() + 0.0 * sum(p.reshape(-1)[0] for p in self.parameters())
         x = sample.masked_fill(~point_mask[..., None], 0.0)
         out = self._forward(x, timestep, element_mask, point_mask, cond, cond_mask, element_class)
         return out.masked_fill(~point_mask[..., None], 0.0)
