@@ -28,6 +28,19 @@ _EXPORTS = {
     "PolygonIsIntersection": "mapdiffusion.models.qcnet_vocab",
     "PolygonToPolygonType": "mapdiffusion.models.qcnet_vocab",
     "PolygonType": "mapdiffusion.models.qcnet_vocab",
+    "VectorNet": "mapdiffusion.models.vectornet",
+    "SubgraphLayer": "mapdiffusion.models.vectornet",
+    "PolylineSubgraph": "mapdiffusion.models.vectornet",
+    "GlobalGraph": "mapdiffusion.models.vectornet",
+    "normalise_vectors": "mapdiffusion.models.vectornet",
+    "VectorNetPredictor": "mapdiffusion.models.vectornet_predictor",
+    "VectorNetPredictorConfig": "mapdiffusion.models.vectornet_predictor",
+    "TrajectoryPrediction": "mapdiffusion.models.vectornet_predictor",
+    "TrajectoryLoss": "mapdiffusion.models.vectornet_predictor",
+    "trajectory_loss": "mapdiffusion.models.vectornet_predictor",
+    "VectorLayout": "mapdiffusion.models.vectornet_layout",
+    "vector_layout": "mapdiffusion.models.vectornet_layout",
+    "group_slots": "mapdiffusion.models.vectornet_layout",
 }
 
 __all__ = sorted(_EXPORTS)

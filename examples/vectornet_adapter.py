@@ -1,0 +1,340 @@
+"""Wrap a VectorNet trajectory predictor with a map-diffusion refiner and train both, jointly.
+
+    python examples/vectornet_adapter.py          # about 50 s on two idle CPU cores
+
+Wrapping the host (here :class:`~mapdiffusion.models.vectornet_predictor.VectorNetPredictor`,
+called with flat map vectors ``[x_s, y_s, x_e, y_e, attributes..., polyline_id]``) takes::
+
+    from mapdiffusion import DenoiserConfig, MapDiffusion
+    from mapdiffusion.adapters.vectornet import PREDICTOR, VectorNetRefiner, diffusion_config
+
+    diffusion = MapDiffusion(diffusion_config(num_attributes=4, denoiser=DenoiserConfig(kind="unet1d")))
+    model = VectorNetRefiner(predictor, diffusion, schema=PREDICTOR)  # predictor used as is
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)              # host + denoiser
+    for inputs, future, future_mask, gt_map_vectors in loader:
+        prediction = model(**inputs)                                   # the host's own call
+        loss = trajectory_loss(prediction, future, future_mask).total  # the host's own loss
+        loss = loss + w * model.diffusion_loss(**inputs, target_vectors=gt_map_vectors)
+        opt.zero_grad(); loss.backward(); opt.step()
+
+The data: agents' poses along real tracks of the benchmark's train and test scenes
+(``../shared/data``, via :mod:`mapdiffusion.data`; synthetic roads with a car driving along a lane
+when the folder is absent), the 60 m x 30 m ground-truth map patch around each pose, the agent's
+2 s history and 3 s future at 5 Hz. An online mapper's errors are simulated on the map (severity
+1). The host predicts 6 future modes of the agent from the online map's vectors, refined by the
+adapter; the loss is the host's winner-takes-all loss plus the diffusion loss against the
+ground-truth vectors. It prints the losses, the per-point error of the online and refined map
+vectors, and the host's minADE/minFDE fed the refined, the raw online and the ground-truth map.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from einops import rearrange, repeat
+
+from mapdiffusion import DenoiserConfig, MapDiffusion
+from mapdiffusion.adapters.vectornet import PREDICTOR, VectorNetRefiner, diffusion_config
+from mapdiffusion.evaluation.online_errors import OnlineErrorConfig, simulate_online_map
+from mapdiffusion.models.vectornet_predictor import (
+    VectorNetPredictor,
+    VectorNetPredictorConfig,
+    trajectory_loss,
+)
+
+HIST, FUT, STEP, DT = 10, 15, 2, 0.2  # 2 s history, 3 s future, every 2nd 10 Hz step (s)
+NUM_POINTS, NUM_CLASSES = 11, 4  # points per map element; ElementClass values
+DATA = Path(os.environ.get("MAPDIFFUSION_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+
+
+@dataclass
+class Samples:
+    """Agent-centred samples; maps in the patch frame (m), positions in the same frame."""
+
+    gt: np.ndarray  # (S, N, P, 2)
+    online: np.ndarray  # (S, N, P, 2)
+    mask: np.ndarray  # (S, N) valid in both
+    classes: np.ndarray  # (S, N)
+    history: np.ndarray  # (S, HIST + 1, 2), last = now
+    future: np.ndarray  # (S, FUT, 2)
+    future_mask: np.ndarray  # (S, FUT)
+    origin: np.ndarray  # (S, 2) the agent now
+    heading: np.ndarray  # (S,) the agent's yaw now (rad)
+
+
+def real_samples(root: Path, split: str, poses_per_scene: int, seed: int) -> list[dict]:
+    """Poses on moving tracks with a full history; their patches, histories and futures."""
+    from mapdiffusion.data import PatchConfig, PoseSampler, discover_scenes, patches_at, split_scenes
+    from mapdiffusion.geometry import to_local
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for ref in split_scenes(discover_scenes(root), split, strict=False):
+        scene = ref.load()
+        tracks = scene.tracks
+        poses = [
+            p
+            for p in PoseSampler(stride=5, min_speed=2.0, seed=seed).poses(tracks)
+            if p.time_index >= HIST * STEP
+            and tracks.valid[p.track_index, p.time_index - HIST * STEP : p.time_index + 1 : STEP].all()
+        ]
+        if len(poses) > poses_per_scene:
+            poses = [poses[i] for i in np.sort(rng.choice(len(poses), poses_per_scene, replace=False))]
+        for pose, patch in zip(poses, patches_at(scene, poses, PatchConfig(num_points=NUM_POINTS))):
+            a, t = pose.track_index, pose.time_index
+            hist_t = t + STEP * np.arange(-HIST, 1)
+            fut_t = t + STEP * np.arange(1, FUT + 1)
+            inside = fut_t < tracks.num_steps
+            fut_t = np.minimum(fut_t, tracks.num_steps - 1)
+            fut_mask = inside & tracks.valid[a, fut_t]
+            if fut_mask.sum() < 5 or len(patch) == 0:
+                continue
+            history = to_local(tracks.position[a, hist_t], pose.origin, pose.heading)
+            future = to_local(tracks.position[a, fut_t], pose.origin, pose.heading)
+            out.append(
+                dict(
+                    points=patch.points,
+                    classes=patch.classes,
+                    history=history,
+                    future=future,
+                    future_mask=fut_mask,
+                    origin=np.zeros(2),
+                    heading=0.0,
+                )
+            )
+    return out
+
+
+def synthetic_samples(num: int, seed: int) -> list[dict]:
+    """Synthetic roads; the agent drives along a random lane centerline at 4-12 m/s."""
+    from mapdiffusion.synthetic import CENTERLINE, synthetic_batch
+
+    batch = synthetic_batch(num, NUM_POINTS, seed=seed)
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(num):
+        lanes = np.flatnonzero(batch.element_mask[i] & (batch.classes[i] == CENTERLINE))
+        if lanes.size == 0:
+            continue
+        lane = batch.points[i, rng.choice(lanes)].astype(np.float64)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(lane, axis=0), axis=-1))])
+        s_now, speed = rng.uniform(0.3, 0.6) * arc[-1], rng.uniform(4.0, 12.0)
+
+        def at(s, arc=arc, lane=lane):
+            return np.stack([np.interp(s, arc, lane[:, 0]), np.interp(s, arc, lane[:, 1])], -1)
+
+        s_hist = s_now + speed * DT * np.arange(-HIST, 1)
+        s_fut = s_now + speed * DT * np.arange(1, FUT + 1)
+        tangent = at(s_now + 0.5) - at(s_now - 0.5)
+        n = int(batch.element_mask[i].sum())
+        out.append(
+            dict(
+                points=batch.points[i, :n],
+                classes=batch.classes[i, :n],
+                history=at(np.maximum(s_hist, 0.0)),
+                future=at(s_fut),
+                future_mask=s_fut <= arc[-1],
+                origin=at(s_now),
+                heading=float(np.arctan2(tangent[1], tangent[0])),
+            )
+        )
+    return out
+
+
+def assemble(items: list[dict], seed: int) -> Samples:
+    """Pad the patches, simulate the online map, stack everything."""
+    n = max(len(it["points"]) for it in items)
+    gt = np.zeros((len(items), n, NUM_POINTS, 2), np.float32)
+    classes = np.zeros((len(items), n), np.int64)
+    gt_mask = np.zeros((len(items), n), bool)
+    for i, it in enumerate(items):
+        k = len(it["points"])
+        gt[i, :k], classes[i, :k], gt_mask[i, :k] = it["points"], it["classes"], True
+    online, online_mask, _ = simulate_online_map(gt, gt_mask, OnlineErrorConfig(severity=1), rng=seed)
+    stack = lambda key, dt=np.float32: np.stack([np.asarray(it[key]) for it in items]).astype(dt)  # noqa: E731
+    return Samples(
+        gt,
+        online.astype(np.float32),
+        gt_mask & online_mask,
+        classes,
+        stack("history"),
+        stack("future"),
+        stack("future_mask", bool),
+        stack("origin"),
+        stack("heading"),
+    )
+
+
+def map_vectors(points: torch.Tensor, mask: torch.Tensor, classes: torch.Tensor):
+    """Flat VectorNet rows ``[x_s, y_s, x_e, y_e, class one-hot (4), polyline id]`` of valid elements."""
+    b_idx, n_idx = mask.nonzero(as_tuple=True)
+    pts = points[b_idx, n_idx]  # (L, P, 2)
+    v = pts.shape[1] - 1
+    onehot = F.one_hot(classes[b_idx, n_idx], NUM_CLASSES).float()
+    rows = torch.cat(
+        [
+            pts[:, :-1],
+            pts[:, 1:],
+            repeat(onehot, "l a -> l v a", v=v),
+            repeat(n_idx.float(), "l -> l v 1", v=v),
+        ],
+        dim=-1,
+    )
+    index = torch.arange(len(b_idx)).repeat_interleave(v)
+    return rearrange(rows, "l v d -> (l v) d"), index, b_idx
+
+
+def host_inputs(s: Samples, idx: np.ndarray, which: str = "online") -> tuple[dict, torch.Tensor]:
+    """The host's call for samples ``idx`` (map: ``"online"`` or ``"gt"``) and the GT map rows."""
+    mask = torch.as_tensor(s.mask[idx])
+    n = max(int(mask.sum(1).max()), 1)  # trim padding shared with other batches
+    order = torch.argsort(mask.to(torch.int8), dim=1, descending=True, stable=True)[:, :n]
+
+    def take(a: np.ndarray) -> torch.Tensor:  # samples idx, valid elements first, N trimmed
+        index = order.view(*order.shape, *([1] * (a.ndim - 2))).expand(-1, -1, *a.shape[2:])
+        return torch.gather(torch.as_tensor(a[idx]), 1, index)
+
+    mask, classes = take(s.mask), take(s.classes)
+    rows, index, batch = map_vectors(take(s.online if which == "online" else s.gt), mask, classes)
+    gt_rows, _, _ = map_vectors(take(s.gt), mask, classes)
+    hist = torch.as_tensor(s.history[idx])
+    k = hist.shape[1] - 1
+    step = repeat(torch.arange(1, k + 1) / k, "k -> b k 1", b=len(idx))
+    ids = repeat(torch.arange(len(idx)).float(), "b -> b k 1", k=k)
+    agents = rearrange(torch.cat([hist[:, :-1], hist[:, 1:], step, ids], -1), "b k d -> (b k) d")
+    inputs = dict(
+        map_vectors=rows,
+        map_polyline_index=index,
+        map_polyline_batch=batch,
+        agent_vectors=agents,
+        agent_polyline_index=torch.arange(len(idx)).repeat_interleave(k),
+        agent_polyline_batch=torch.arange(len(idx)),
+        target_polyline=torch.arange(len(idx)),
+        origin=torch.as_tensor(s.origin[idx]),
+        heading=torch.as_tensor(s.heading[idx]),
+    )
+    return inputs, gt_rows
+
+
+def endpoint_error(rows: torch.Tensor, gt_rows: torch.Tensor) -> float:
+    """Mean distance (m) between corresponding vector endpoints."""
+    d = (rows[:, :4] - gt_rows[:, :4]).view(-1, 2, 2).norm(dim=-1)
+    return float(d.mean())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument(
+        "--diffusion-weight",
+        type=float,
+        default=100.0,
+        help="weight of the diffusion loss (latent units are small) against the host loss",
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--data", type=Path, default=DATA, help="data root ($MAPDIFFUSION_DATA or ../shared/data)"
+    )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads; these tensors are small, and one thread does not fight over shared cores",
+    )
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    start = time.perf_counter()
+
+    try:
+        train_items, test_items = (
+            real_samples(args.data, "train", 80, args.seed),
+            real_samples(args.data, "test", 40, args.seed + 1),
+        )
+        if not train_items or not test_items:
+            raise FileNotFoundError(f"no usable scenes under {args.data}")
+        source = f"real tracks and maps from {args.data}"
+    except (FileNotFoundError, ImportError, ValueError) as error:
+        train_items, test_items = synthetic_samples(512, args.seed), synthetic_samples(128, args.seed + 1)
+        source = f"synthetic roads ({error})"
+    train, test = assemble(train_items, args.seed), assemble(test_items, args.seed + 1)
+    print(
+        f"data: {source}\n  {len(train.mask)} train / {len(test.mask)} test samples, "
+        f"{train.mask.sum(1).mean():.1f} map elements per patch ({time.perf_counter() - start:.0f} s)"
+    )
+
+    predictor = VectorNetPredictor(
+        VectorNetPredictorConfig(
+            map_vector_dim=4 + NUM_CLASSES + 1,
+            agent_vector_dim=6,
+            future_steps=FUT,
+            num_modes=6,
+            hidden_dim=64,
+        )
+    )
+    diffusion = MapDiffusion(
+        diffusion_config(NUM_CLASSES, denoiser=DenoiserConfig(kind="unet1d", hidden_dim=32, depth=1))
+    )
+    model = VectorNetRefiner(predictor, diffusion, schema=PREDICTOR)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=args.steps)
+    rng = np.random.default_rng(args.seed)
+    t_train = time.perf_counter()
+    for step in range(1, args.steps + 1):
+        idx = rng.choice(len(train.mask), args.batch, replace=False)
+        inputs, gt_rows = host_inputs(train, idx)
+        fut, fmask = torch.as_tensor(train.future[idx]), torch.as_tensor(train.future_mask[idx])
+        host = trajectory_loss(model(**inputs), fut, fmask)
+        diff = model.diffusion_loss(**inputs, target_vectors=gt_rows)
+        loss = host.total + args.diffusion_weight * diff
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step == 1 or step % 50 == 0:
+            print(
+                f"step {step:4d}  host loss {float(host.total.detach()):6.3f} "
+                f"(minADE {float(host.min_ade):5.2f} m)  diffusion loss {float(diff.detach()):.5f}"
+                f"  ({time.perf_counter() - t_train:.0f} s)"
+            )
+
+    model.eval()
+    idx = np.arange(len(test.mask))
+    fut, fmask = torch.as_tensor(test.future), torch.as_tensor(test.future_mask)
+    with torch.no_grad():
+        inputs, gt_rows = host_inputs(test, idx)
+        refined = model.refine_vectors(
+            inputs["map_vectors"], inputs["map_polyline_index"], inputs["map_polyline_batch"]
+        )
+        predictions = {
+            "refined map (adapter)": model(**inputs),
+            "raw online map": predictor(**inputs),
+            "ground-truth map": predictor(**host_inputs(test, idx, "gt")[0]),
+        }
+    results = {name: trajectory_loss(p, fut, fmask) for name, p in predictions.items()}
+    moved = predictions["ground-truth map"].trajectories - predictions["raw online map"].trajectories
+    before, after = endpoint_error(inputs["map_vectors"], gt_rows), endpoint_error(refined, gt_rows)
+    print(f"\nheld-out: {len(idx)} samples, {gt_rows.shape[0]} map vectors")
+    print(f"per-point error of the online map vectors : {before:.3f} m")
+    print(
+        f"per-point error of the refined map vectors: {after:.3f} m ({100 * (before - after) / before:+.1f} %)"
+    )
+    for name, r in results.items():
+        print(f"host fed the {name:22s}: minADE {float(r.min_ade):.3f} m  minFDE {float(r.min_fde):.3f} m")
+    print(
+        f"how much the map matters to the host: predictions move {float(moved.norm(dim=-1).mean()):.3f} m "
+        "on average between the online and the ground-truth map"
+    )
+    print(f"total {time.perf_counter() - start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
