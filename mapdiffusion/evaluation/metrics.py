@@ -91,8 +91,10 @@ def per_point_l2(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None =
 
 def _directed_chamfer(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(d(a, b), d(b, a))`` for ``a (..., P, 2)``, ``b (..., Q, 2)`` (lead dims broadcast)."""
-    dist = np.linalg.norm(a[..., :, None, :] - b[..., None, :, :], axis=-1)
-    return dist.min(axis=-1).mean(axis=-1), dist.min(axis=-2).mean(axis=-1)
+    dx = a[..., :, None, 0] - b[..., None, :, 0]
+    dy = a[..., :, None, 1] - b[..., None, :, 1]
+    sq = dx * dx + dy * dy  # sqrt is monotonic: take it after the minimum
+    return np.sqrt(sq.min(axis=-1)).mean(axis=-1), np.sqrt(sq.min(axis=-2)).mean(axis=-1)
 
 
 def _resample_all(points: np.ndarray, num_sample: int, mask: np.ndarray | None = None) -> np.ndarray:
@@ -142,12 +144,16 @@ def chamfer_distance(
     return np.where(mask, 0.5 * (ab + ba), np.nan)
 
 
-def pairwise_chamfer(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
+def pairwise_chamfer(pred: np.ndarray, target: np.ndarray, max_distance: float | None = None) -> np.ndarray:
     """Symmetric Chamfer distance (m) between every predicted and every ground-truth element.
 
     Args:
         pred: predicted elements (m).
         target: ground-truth elements (m).
+        max_distance: if given, pairs whose bounding boxes are farther apart than this (m) are
+            not computed and get ``inf``. Exact as a filter: every point of one element is at
+            least the box gap from every point of the other, so such a pair's Chamfer distance
+            exceeds ``max_distance`` anyway.
 
     Shapes:
         pred: ``(N, P, 2)``; target: ``(M, Q, 2)``; returns ``(N, M)``.
@@ -160,10 +166,19 @@ def pairwise_chamfer(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
     for name, arr in (("pred", pred), ("target", target)):
         if arr.ndim != 3 or arr.shape[-1] != 2 or not np.all(np.isfinite(arr)):
             raise ValueError(f"{name} must be a finite array of shape (K, P, 2), got {arr.shape}")
-    out = np.empty((len(pred), len(target)))
+    out = np.full((len(pred), len(target)), np.inf)
+    if max_distance is None:
+        candidates = np.ones_like(out, dtype=bool)
+    else:
+        lo_p, hi_p = pred.min(axis=1), pred.max(axis=1)
+        lo_t, hi_t = target.min(axis=1), target.max(axis=1)
+        gap = np.maximum(lo_t[None] - hi_p[:, None], lo_p[:, None] - hi_t[None]).clip(min=0)  # (N, M, 2)
+        candidates = np.linalg.norm(gap, axis=-1) <= max_distance
     for i, element in enumerate(pred):  # one row at a time keeps memory at M * P * Q
-        ab, ba = _directed_chamfer(element[None], target)
-        out[i] = 0.5 * (ab + ba)
+        cols = np.flatnonzero(candidates[i])
+        if len(cols):
+            ab, ba = _directed_chamfer(element[None], target[cols])
+            out[i, cols] = 0.5 * (ab + ba)
     return out
 
 
@@ -400,7 +415,8 @@ def chamfer_ap(
             if num_sample is not None:
                 p, g = _resample_all(p, num_sample), _resample_all(g, num_sample)
             scores.append(s)
-            dists.append(pairwise_chamfer(p, g) if len(g) else np.zeros((len(p), 0)))
+            far = max(thresholds)  # pairs farther apart than every threshold can never match
+            dists.append(pairwise_chamfer(p, g, max_distance=far) if len(g) else np.zeros((len(p), 0)))
             gt_counts.append(len(g))
         num_gt[c], num_pred[c] = sum(gt_counts), sum(len(s) for s in scores)
         if num_gt[c] == 0:
