@@ -76,7 +76,7 @@ def main() -> None:
         opt.step()
         sched.step()
         if step % 100 == 0:
-            print(f"step {step:4d}  loss {float(loss):.5f}  ({time.perf_counter() - start:.0f} s)")
+            print(f"step {step:4d}  loss {loss.item():.5f}  ({time.perf_counter() - start:.0f} s)")
 
     model.eval()
     with torch.no_grad():

@@ -1,0 +1,296 @@
+"""``mapdiffusion bench-map``: train map refiners on real patches of some places, test on others.
+
+Protocol (every number a model is judged on comes from places it never trained on):
+
+1. Ground-truth patches (60 m × 30 m, P = 20) along moving vehicles of the training scenes
+   (``BENCHMARK_SPLIT``: av2 7fab2350 and nuScenes 0061/0103/0553/0655) and of the test scenes (av2
+   adcf7d18, the av2 forecasting scenario, nuScenes 0757/0796), with the agent tracks seen in each
+   patch over the past 2 s.
+2. Training online maps from the error simulator under a mixture of conditions (clean, single
+   components, all components; severity up to 2); test online maps under each evaluated condition
+   with fixed seeds.
+3. ``t_trunc`` is the first step whose diffusion noise reaches the RMS per-coordinate error (latent
+   units) of the training online maps at severity 1: the truncated start then carries as much noise as
+   the map has error.
+4. Baselines are tuned on training online maps; learned refiners are trained on them. The test split
+   is only ever scored.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mapdiffusion.bench import map_methods as mm
+from mapdiffusion.bench.map_data import PatchSet, build_patch_set, simulate, training_draws
+from mapdiffusion.bench.map_report import format_table, score, spearman
+from mapdiffusion.data import discover_scenes, split_scenes
+from mapdiffusion.evaluation.baselines import Baseline, apply_baseline, tune_baseline
+from mapdiffusion.schedules import NoiseSchedule
+
+log = logging.getLogger(__name__)
+
+AP_CONDITIONS = ((1.0, "all"), (1.0, "dropout"), (1.0, "false_positive"))
+"""Chamfer AP (slow: 100-point resampling of every pair) is scored where elements go missing or
+appear, at each method's default setting (deterministic start, one step); ``ap`` is null elsewhere."""
+COMPONENTS = ("offset", "rotation", "bending", "jitter", "truncation", "dropout", "false_positive")
+SEVERITIES = (0.0, 0.5, 1.0, 2.0)
+METHODS = (
+    mm.LearnedMethod("unet1d", "unet1d"),
+    mm.LearnedMethod("transformer", "transformer"),
+    mm.LearnedMethod("transformer+agents", "transformer", agents=True),
+)
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """Budget of a run; ``quick()`` fits in about 3 minutes, the default in about 15."""
+
+    train_steps: int = 1500
+    ablation_steps: int = 1500
+    num_draws: int = 3
+    max_test_patches_per_scene: int = 50
+    max_train_patches_per_scene: int | None = None
+    hidden_dim: int = 64
+    depth: int = 2
+    batch_size: int = 16
+    lr: float = 1e-3
+    num_samples: int = 8
+    tune_patches: int = 48
+    seed: int = 0
+
+    @classmethod
+    def quick(cls) -> BenchConfig:
+        return cls(
+            train_steps=150,
+            ablation_steps=150,
+            num_draws=1,
+            max_test_patches_per_scene=10,
+            max_train_patches_per_scene=60,
+            hidden_dim=32,
+            depth=1,
+            num_samples=4,
+        )
+
+
+def _progress():
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # progress bars are a nicety of the [bench] extra
+        return None
+    return tqdm
+
+
+def choose_t_trunc(patches: PatchSet, seed: int) -> tuple[int, float]:
+    """First step whose noise reaches the training online maps' RMS latent error at severity 1."""
+    sim = simulate(patches, 1.0, seed=seed, false_positive_rate=0.0)
+    n = patches.gt.shape[1]
+    err = (sim.online[:, :n] - patches.gt)[sim.joint] / np.asarray(mm.CODEC_SCALE)
+    rms = float(np.sqrt((err**2).mean()))
+    return NoiseSchedule().timestep_for_noise(rms), rms
+
+
+def _conditions():
+    return [(s, "all") for s in SEVERITIES] + [(1.0, c) for c in COMPONENTS]
+
+
+def _learned_settings(method: mm.LearnedMethod, t_trunc: int):
+    if method.regression:
+        return [("deterministic", 1)]
+    steps = sorted({1, 2, t_trunc})
+    return [(start, k) for start in ("deterministic", "noised") for k in steps]
+
+
+def evaluate(
+    split: str, patches: PatchSet, models: dict, baselines: dict, t_trunc: int, cfg: BenchConfig, seed: int
+):
+    """Rows of every method, setting and condition on one evaluation set."""
+    rows, progress = [], _progress()
+    conditions = _conditions()
+    bar = progress(conditions, desc=f"evaluate {split}") if progress else conditions
+    for ci, (severity, component) in enumerate(bar):
+        sim = simulate(patches, severity, component, seed=seed + 101 * ci)
+        base = dict(split=split, severity=severity, component=component)
+        args = (patches.gt, patches.mask, sim.joint, sim.online_mask, sim.classes, patches.classes)
+        rows.append({**base, "method": "identity", "start": None, "steps": None, **score(sim.online, *args)})
+        for name, value in baselines.items():
+            smoothed = apply_baseline(name, sim.online, sim.online_mask, value)
+            rows.append({**base, "method": name, "start": None, "steps": None, **score(smoothed, *args)})
+        for method, model in models.items():
+            for start, k in _learned_settings(method, t_trunc):
+                refined = mm.refine_set(
+                    model, method, patches, sim.online, sim.online_mask, sim.classes, start, k, seed=seed
+                )
+                rows.append(
+                    {**base, "method": method.name, "start": start, "steps": k, **score(refined, *args)}
+                )
+        if (severity, component) == (1.0, "all"):
+            n = patches.gt.shape[1]
+            for method, model in models.items():
+                if method.regression:
+                    continue
+                mean, spread = mm.sample_spread(
+                    model,
+                    method,
+                    patches,
+                    sim.online,
+                    sim.online_mask,
+                    sim.classes,
+                    cfg.num_samples,
+                    1,
+                    seed=seed,
+                )
+                err = np.linalg.norm(mean[:, :n] - patches.gt, axis=-1)
+                valid = np.broadcast_to(sim.joint[..., None], err.shape)
+                rows.append(
+                    {
+                        **base,
+                        "method": f"{method.name}:spread",
+                        "start": "noised",
+                        "steps": 1,
+                        "spearman": spearman(spread[:, :n][valid], err[valid]),
+                        "chamfer_m": None,
+                        "l2_m": None,
+                        "heading_deg": None,
+                        "ap": None,
+                    }
+                )
+    return rows
+
+
+def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig | None = None) -> dict:
+    cfg = cfg or BenchConfig()
+    out.mkdir(parents=True, exist_ok=True)
+    cache = out / "cache"
+    started = time.perf_counter()
+    torch.manual_seed(cfg.seed)
+    refs = discover_scenes(data)
+    log.info("train scenes:")
+    train = build_patch_set(
+        split_scenes(refs, "train"),
+        cache,
+        max_patches_per_scene=cfg.max_train_patches_per_scene,
+        seed=cfg.seed,
+    )
+    log.info("test scenes:")
+    test = build_patch_set(
+        split_scenes(refs, "test"), cache, max_patches_per_scene=cfg.max_test_patches_per_scene, seed=cfg.seed
+    )
+    t_trunc, rms = choose_t_trunc(train, cfg.seed)
+    log.info("t_trunc = %d (training online maps' RMS latent error %.4f at severity 1)", t_trunc, rms)
+
+    online, joint = training_draws(train, cfg.num_draws, seed=cfg.seed)
+    tune_set = train.subset(np.random.default_rng(cfg.seed).permutation(len(train))[: cfg.tune_patches])
+    tune = simulate(tune_set, 1.0, seed=cfg.seed + 7, false_positive_rate=0.0)
+    n = train.gt.shape[1]
+    baselines = {}
+    for b in Baseline:
+        res = tune_baseline(b, tune.online[:, :n], tune_set.gt, tune.joint)
+        baselines[b.value] = res.best_value
+        log.info("baseline %s tuned on train: %s = %g", b.value, res.parameter, res.best_value)
+
+    models, progress = {}, _progress()
+    for method in METHODS:
+        model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth)
+        mm.train_model(
+            model, method, train, online, joint, cfg.train_steps, cfg.batch_size, cfg.lr, cfg.seed, progress
+        )
+        models[method] = model
+    # the ablation: the best core on a validation draw of the *training* patches, as a plain regressor
+    val = simulate(
+        train.subset(np.arange(min(128, len(train)))), 1.0, seed=cfg.seed + 13, false_positive_rate=0.0
+    )
+    val_patches = train.subset(np.arange(min(128, len(train))))
+    val_l2 = {}
+    for method, model in models.items():
+        refined = mm.refine_set(
+            model, method, val_patches, val.online, val.online_mask, val.classes, "deterministic", 1
+        )
+        val_l2[method] = score(
+            refined,
+            val_patches.gt,
+            val_patches.mask,
+            val.joint,
+            val.online_mask,
+            val.classes,
+            val_patches.classes,
+        )["l2_m"]
+    best = min(val_l2, key=val_l2.get)
+    log.info(
+        "validation L2 (train patches, fresh errors): %s; best: %s",
+        {m.name: round(v, 4) for m, v in val_l2.items()},
+        best.name,
+    )
+    ablation = mm.LearnedMethod(f"{best.name}:regression", best.core, agents=best.agents, regression=True)
+    model = mm.build_model(ablation, t_trunc, cfg.hidden_dim, cfg.depth)
+    mm.train_model(
+        model, ablation, train, online, joint, cfg.ablation_steps, cfg.batch_size, cfg.lr, cfg.seed, progress
+    )
+    models[ablation] = model
+
+    rows = evaluate("test", test, models, baselines, t_trunc, cfg, seed=10_000)
+    if test_data is not None:
+        extra_refs = discover_scenes(test_data)
+        log.info("extra scenes (%s):", test_data)
+        extra = build_patch_set(
+            extra_refs, cache, max_patches_per_scene=cfg.max_test_patches_per_scene, seed=cfg.seed
+        )
+        rows += evaluate("extra", extra, models, baselines, t_trunc, cfg, seed=20_000)
+
+    _figure(out / "refined.png", test, models[best], best, seed=10_000 + 2 * 101)
+    result = {
+        "config": asdict(cfg),
+        "t_trunc": t_trunc,
+        "train_rms_latent_error": rms,
+        "baseline_parameters": baselines,
+        "best_method": best.name,
+        "validation_l2_m": {m.name: v for m, v in val_l2.items()},
+        "num_patches": {"train": len(train), "test": len(test)},
+        "seconds": time.perf_counter() - started,
+        "rows": rows,
+    }
+    (out / "results.json").write_text(json.dumps(result, indent=1, default=float))
+    return result
+
+
+def _figure(path: Path, patches: PatchSet, model, method, seed: int) -> None:
+    from mapdiffusion.evaluation.plot import plot_patches
+
+    pick = np.linspace(0, len(patches) - 1, 8).astype(int)
+    sub = patches.subset(pick)
+    sim = simulate(sub, 1.0, seed=seed)
+    refined = mm.refine_set(model, method, sub, sim.online, sim.online_mask, sim.classes, "deterministic", 1)
+    plot_patches(
+        sub.gt,
+        sim.online,
+        refined,
+        gt_mask=sub.mask,
+        online_mask=sim.online_mask,
+        refined_mask=sim.online_mask,
+        labels=sub.classes,
+        class_names=("divider", "boundary", "ped_crossing", "centerline"),
+        titles=[str(s) for s in sub.scenes],
+        path=path,
+    )
+
+
+def main(args) -> None:
+    cfg = BenchConfig.quick() if args.quick else BenchConfig()
+    result = run(Path(args.data), Path(args.out), Path(args.test_data) if args.test_data else None, cfg)
+    print(
+        f"t_trunc = {result['t_trunc']}, best learned method (validation): {result['best_method']}, "
+        f"{result['seconds']:.0f} s"
+    )
+    print(format_table(result["rows"], "test"))
+    if args.test_data:
+        print(format_table(result["rows"], "extra"))
+    spreads = [r for r in result["rows"] if "spearman" in r]
+    for r in spreads:
+        print(f"[{r['split']}] {r['method']}: Spearman(spread, error) = {r['spearman']:.3f}")
+    print(f"wrote {Path(args.out) / 'results.json'} and {Path(args.out) / 'refined.png'}")

@@ -1,0 +1,207 @@
+"""The methods of the map-denoising benchmark: learned refiners (trained here) and their inference."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from mapdiffusion import DenoiserConfig, MapDiffusion, MapDiffusionConfig, cartesian
+from mapdiffusion.bench.map_data import AGENT_DIM, HISTORY_STEPS, PatchSet
+
+log = logging.getLogger(__name__)
+
+CODEC_SCALE = (30.0, 30.0)
+"""Isotropic latent scale (m): the metrics weigh x and y errors alike, so the loss does too."""
+
+
+@dataclass(frozen=True)
+class LearnedMethod:
+    """A learned refiner of the benchmark.
+
+    Attributes:
+        name: the method's name in ``results.json``.
+        core: ``"unet1d"`` or ``"transformer"``.
+        agents: condition on agent-history tokens.
+        regression: train as a plain one-shot regressor (no diffusion noise), the ablation.
+    """
+
+    name: str
+    core: str
+    agents: bool = False
+    regression: bool = False
+
+
+def build_model(method: LearnedMethod, t_trunc: int, hidden_dim: int, depth: int) -> MapDiffusion:
+    cfg = MapDiffusionConfig(
+        codec=cartesian(CODEC_SCALE),
+        denoiser=DenoiserConfig(
+            kind=method.core,
+            hidden_dim=hidden_dim,
+            depth=depth,
+            num_heads=4,
+            cond_dim=AGENT_DIM if method.agents else 0,
+            num_classes=4,
+            channel_mult=(1, 2),
+        ),
+        t_trunc=t_trunc,
+    )
+    return MapDiffusion(cfg)
+
+
+def _flip_y(gt, online, agents):
+    """Mirror patches left-right (y → -y): a mirrored road is still a road."""
+    gt, online, agents = gt.clone(), online.clone(), agents.clone()
+    gt[..., 1] *= -1
+    online[..., 1] *= -1
+    agents[..., 1 : 3 * HISTORY_STEPS : 3] *= -1
+    return gt, online, agents
+
+
+def train_model(
+    model: MapDiffusion,
+    method: LearnedMethod,
+    patches: PatchSet,
+    online: np.ndarray,
+    joint: np.ndarray,
+    steps: int,
+    batch_size: int = 16,
+    lr: float = 1e-3,
+    seed: int = 0,
+    progress: Callable | None = None,
+) -> list[float]:
+    """Train on draw-major online maps (``online[i]`` belongs to patch ``i % len(patches)``)."""
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    b = len(patches)
+    gt_all = torch.as_tensor(patches.gt)
+    cls_all = torch.as_tensor(patches.classes)
+    agents_all = torch.as_tensor(patches.agents)
+    amask_all = torch.as_tensor(patches.agent_mask)
+    online_all, joint_all = torch.as_tensor(online), torch.as_tensor(joint)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.05)
+    model.train()
+    losses = []
+    bar = progress(range(steps), desc=f"train {method.name}", leave=False) if progress else range(steps)
+    start = time.perf_counter()
+    counts = joint_all.sum(1).double()
+    batches: list[torch.Tensor] = []
+    for _ in bar:
+        if not batches:  # an epoch of batches of similar element counts, in random order
+            order = torch.argsort(counts + 4 * torch.rand(len(counts), generator=gen, dtype=torch.float64))
+            chunks = list(order.split(batch_size))
+            batches = [chunks[i] for i in torch.randperm(len(chunks), generator=gen).tolist()]
+        idx = batches.pop()
+        p = idx % b
+        em = joint_all[idx]
+        n = _trim(em)
+        gt, on, agents = gt_all[p, :n], online_all[idx, :n], agents_all[p]
+        if torch.rand((), generator=gen) < 0.5:
+            gt, on, agents = _flip_y(gt, on, agents)
+        kw = dict(element_mask=em[:, :n], element_class=cls_all[p, :n])
+        if method.agents:
+            kw.update(cond=agents, cond_mask=amask_all[p])
+        loss = model.loss(on, gt, generator=gen, noise=not method.regression, **kw)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+    log.info(
+        "trained %s: %d steps in %.0f s, final loss %.5f",
+        method.name,
+        steps,
+        time.perf_counter() - start,
+        np.mean(losses[-50:]),
+    )
+    model.eval()
+    return losses
+
+
+def _trim(mask: torch.Tensor) -> int:
+    """Element slots a batch needs: up to its last valid slot (patches pad at the end)."""
+    valid = mask.any(0).nonzero()
+    return int(valid.max()) + 1 if len(valid) else 1
+
+
+def _batches(mask: np.ndarray, size: int):
+    """Index arrays of patches with similar element counts, so batches carry little padding."""
+    order = np.argsort(mask.sum(1), kind="stable")
+    for s in range(0, len(order), size):
+        yield order[s : s + size]
+
+
+@torch.no_grad()
+def refine_set(
+    model: MapDiffusion,
+    method: LearnedMethod,
+    patches: PatchSet,
+    online: np.ndarray,
+    online_mask: np.ndarray,
+    classes: np.ndarray,
+    start: str,
+    num_steps: int,
+    seed: int = 0,
+    batch_size: int = 64,
+) -> np.ndarray:
+    """Refine every online map of a set (all slots, false positives included)."""
+    out = online.copy()
+    gen = torch.Generator().manual_seed(seed)
+    for sl in _batches(online_mask, batch_size):
+        em = torch.as_tensor(online_mask[sl])
+        n = _trim(em)
+        kw = dict(
+            element_mask=em[:, :n],
+            element_class=torch.as_tensor(classes[sl, :n]),
+            num_steps=num_steps,
+            start=start,
+            generator=gen,
+        )
+        if method.agents:
+            kw.update(
+                cond=torch.as_tensor(patches.agents[sl]), cond_mask=torch.as_tensor(patches.agent_mask[sl])
+            )
+        out[sl, :n] = model.refine(torch.as_tensor(online[sl, :n]), **kw).refined.numpy()
+    return out
+
+
+@torch.no_grad()
+def sample_spread(
+    model: MapDiffusion,
+    method: LearnedMethod,
+    patches: PatchSet,
+    online: np.ndarray,
+    online_mask: np.ndarray,
+    classes: np.ndarray,
+    num_samples: int,
+    num_steps: int,
+    seed: int = 0,
+    batch_size: int = 32,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean of K hypotheses and their per-point spread (m) for every online map of a set."""
+    mean = online.copy()
+    spread = np.zeros(online.shape[:-1], np.float32)
+    gen = torch.Generator().manual_seed(seed)
+    for sl in _batches(online_mask, batch_size):
+        em = torch.as_tensor(online_mask[sl])
+        n = _trim(em)
+        kw = dict(
+            element_mask=em[:, :n],
+            element_class=torch.as_tensor(classes[sl, :n]),
+            num_samples=num_samples,
+            num_steps=num_steps,
+            generator=gen,
+        )
+        if method.agents:
+            kw.update(
+                cond=torch.as_tensor(patches.agents[sl]), cond_mask=torch.as_tensor(patches.agent_mask[sl])
+            )
+        out = model.sample(torch.as_tensor(online[sl, :n]), **kw)
+        mean[sl, :n], spread[sl, :n] = out.mean.numpy(), out.spread.numpy()
+    return mean, spread

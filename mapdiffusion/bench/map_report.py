@@ -1,0 +1,101 @@
+"""Scoring, tables and figures of the map-denoising benchmark."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mapdiffusion.evaluation.metrics import chamfer_ap, summarize_errors
+
+ROW_FIELDS = (
+    "split",
+    "method",
+    "start",
+    "steps",
+    "severity",
+    "component",
+    "chamfer_m",
+    "l2_m",
+    "heading_deg",
+    "ap",
+)
+
+
+def score(
+    pred: np.ndarray, gt, gt_mask, joint, online_mask, online_classes, gt_classes, with_ap=True
+) -> dict:
+    """Per-element errors on the ground-truth slots, and (``with_ap``) Chamfer mAP over every slot.
+
+    The online map carries no confidences, so every prediction scores 1 (ties keep slot order).
+    """
+    n = gt.shape[1]
+    errors = summarize_errors(pred[:, :n], gt, joint)
+    if not with_ap:
+        return {
+            "chamfer_m": errors["chamfer"],
+            "l2_m": errors["l2"],
+            "heading_deg": errors["heading_deg"],
+            "ap": None,
+        }
+    ap = chamfer_ap(
+        pred,
+        online_classes,
+        online_mask.astype(np.float64),
+        gt,
+        gt_classes,
+        pred_mask=online_mask,
+        gt_mask=gt_mask,
+        num_classes=4,
+    ).mean_ap
+    return {
+        "chamfer_m": errors["chamfer"],
+        "l2_m": errors["l2"],
+        "heading_deg": errors["heading_deg"],
+        "ap": ap,
+    }
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman rank correlation (average ranks for ties)."""
+    from mapdiffusion._optional import require
+
+    stats = require("scipy.stats", "bench")
+    if len(a) < 3:
+        return float("nan")
+    return float(stats.spearmanr(a, b).statistic)
+
+
+def _fmt(v, spec=".3f"):
+    return "—" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+
+
+def format_table(rows: list[dict], split: str = "test") -> str:
+    """The main table (severity 1, all components) and the do-no-harm table."""
+    rows = [r for r in rows if r["split"] == split and "spearman" not in r]
+    main = [r for r in rows if r["severity"] == 1.0 and r["component"] == "all"]
+    head = f"{'method':<24}{'start':<15}{'steps':>6}{'L2 m':>8}{'Chamfer m':>11}{'heading°':>10}{'mAP':>7}"
+    out = [f"[{split}] severity 1, all components", head, "-" * len(head)]
+    for r in main:
+        out.append(
+            f"{r['method']:<24}{r['start'] or '—':<15}{_fmt(r['steps'], 'd'):>6}{_fmt(r['l2_m']):>8}"
+            f"{_fmt(r['chamfer_m']):>11}{_fmt(r['heading_deg'], '.2f'):>10}{_fmt(r['ap']):>7}"
+        )
+    conditions = []
+    for r in rows:
+        key = (r["severity"], r["component"])
+        if key not in conditions:
+            conditions.append(key)
+    methods = []
+    for r in rows:
+        key = (r["method"], r["start"], r["steps"])
+        if key not in methods and (r["start"] in (None, "deterministic")) and r["steps"] in (None, 1):
+            methods.append(key)
+    out += ["", f"[{split}] per-point L2 (m) by condition (deterministic start, 1 step)"]
+    names = [f"{s:g}/{c}" for s, c in conditions]
+    out.append(f"{'method':<24}" + "".join(f"{n:>15}" for n in names))
+    lookup = {(r["method"], r["start"], r["steps"], r["severity"], r["component"]): r for r in rows}
+    for m in methods:
+        cells = [lookup.get((*m, s, c)) for s, c in conditions]
+        out.append(f"{m[0]:<24}" + "".join(f"{_fmt(c['l2_m'] if c else None):>15}" for c in cells))
+    return "\n".join(out)
