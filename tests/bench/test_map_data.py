@@ -1,0 +1,57 @@
+import numpy as np
+import pytest
+
+from mapdiffusion.bench.map_data import AGENT_DIM, AGENT_SCALE, HISTORY_STEPS, PatchSet, agent_tokens, simulate
+from mapdiffusion.cli import build_parser
+from mapdiffusion.data import AgentType, PatchConfig, Tracks
+from mapdiffusion.synthetic import synthetic_batch
+
+
+def _tracks():
+    t = 30
+    pos = np.zeros((3, t, 2))
+    pos[0, :, 0] = 100.0 + np.arange(t)  # drives along +x through the pose
+    pos[0, :, 1] = 100.0
+    pos[1] = [500.0, 500.0]  # far away: never in the crop
+    pos[2, :, 0] = 100.0
+    pos[2, :, 1] = 105.0
+    valid = np.ones((3, t), bool)
+    valid[2, :25] = False  # seen only in the last 5 steps
+    return Tracks(
+        timestamps=np.arange(t) * 0.1, position=pos, heading=np.zeros((3, t)), velocity=np.zeros((3, t, 2)),
+        valid=valid, type=np.array([int(AgentType.VEHICLE)] * 2 + [int(AgentType.PEDESTRIAN)]),
+        size=np.ones((3, 2)), track_ids=["a", "b", "c"], frame="test",
+    )
+
+
+def test_agent_tokens_hold_the_history_of_agents_seen_in_the_crop():
+    tracks = _tracks()
+    origin = np.array([120.0, 100.0])
+    tokens, mask = agent_tokens(tracks, origin, 0.0, time_index=29, crop=PatchConfig(), max_agents=4)
+    assert tokens.shape == (4, AGENT_DIM) and mask.tolist() == [True, True, False, False]
+    hist = tokens[:, :-1].reshape(4, HISTORY_STEPS, 3)
+    # nearest first: agent 0 is at x = 129 - 120 = 9 m, agent 2 at (-20, 5)
+    np.testing.assert_allclose(hist[0, -1, :2], [9.0 / AGENT_SCALE, 0.0], atol=1e-6)
+    np.testing.assert_allclose(hist[1, -1, :2], [-20.0 / AGENT_SCALE, 5.0 / AGENT_SCALE], atol=1e-6)
+    assert hist[1, :, 2].sum() == 5  # only its valid steps are flagged
+    assert tokens[0, -1] == 1.0 and tokens[1, -1] == 0.0  # vehicle flag
+    assert not tokens[2:].any()
+
+
+def test_simulate_keeps_classes_of_false_positives():
+    batch = synthetic_batch(6, seed=0)
+    n = batch.points.shape[1]
+    patches = PatchSet(batch.points, batch.element_mask, np.where(batch.element_mask, batch.classes, 0),
+                       np.zeros((6, 1, AGENT_DIM), np.float32), np.zeros((6, 1), bool), np.array(["s"] * 6))
+    sim = simulate(patches, 1.0, "false_positive", seed=0, false_positive_rate=5.0)
+    assert sim.online.shape[1] > n and sim.online_mask[:, n:].any()
+    np.testing.assert_array_equal(sim.classes[:, :n][sim.joint], patches.classes[sim.joint])
+    with pytest.raises(ValueError):
+        simulate(patches, -1.0)
+
+
+def test_cli_has_the_benchmarks():
+    parser = build_parser()
+    args = parser.parse_args(["bench-map", "--data", "d", "--out", "o", "--quick"])
+    assert args.quick and args.data == "d"
+    assert parser.parse_args(["bench-latency"]).repeats == 10
