@@ -68,14 +68,15 @@ class BenchConfig:
     @classmethod
     def quick(cls) -> BenchConfig:
         return cls(
-            train_steps=150,
-            ablation_steps=150,
+            train_steps=100,
+            ablation_steps=100,
             num_draws=1,
-            max_test_patches_per_scene=10,
-            max_train_patches_per_scene=60,
+            max_test_patches_per_scene=6,
+            max_train_patches_per_scene=40,
             hidden_dim=32,
             depth=1,
             num_samples=4,
+            tune_patches=16,
         )
 
 
