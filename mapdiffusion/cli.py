@@ -27,9 +27,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=10, help="timed runs per cell (median reported)")
     p.add_argument("--out", default=None, help="folder for latency.json")
     p.set_defaults(func=_latency)
-    p = sub.add_parser("bench-map", help="map denoising on real patches: learned refiners vs classical baselines")
+    p = sub.add_parser(
+        "bench-map", help="map denoising on real patches: learned refiners vs classical baselines"
+    )
     p.add_argument("--data", required=True, help="data root laid out like ../shared/data")
-    p.add_argument("--test-data", default=None, help="another root of the same layout, scored as split 'extra'")
+    p.add_argument(
+        "--test-data", default=None, help="another root of the same layout, scored as split 'extra'"
+    )
     p.add_argument("--out", required=True, help="output folder (results.json, refined.png, patch cache)")
     p.add_argument("--quick", action="store_true", help="a small budget (about 3 minutes)")
     p.set_defaults(func=_bench_map)

@@ -27,9 +27,7 @@ def _check_points(name: str, points: torch.Tensor) -> torch.Tensor:
     return points
 
 
-def _check_batch(
-    name: str, batch: torch.Tensor | None, num: int, like: torch.Tensor
-) -> torch.Tensor:
+def _check_batch(name: str, batch: torch.Tensor | None, num: int, like: torch.Tensor) -> torch.Tensor:
     if batch is None:
         return torch.zeros(num, dtype=torch.long, device=like.device)
     if batch.dim() != 1 or batch.numel() != num:
@@ -357,8 +355,7 @@ def coalesce(
         raise ValueError(f"reduce must be one of {_REDUCTIONS}, got {reduce!r}")
     if edge_attr is not None and edge_attr.size(0) != edge_index.size(1):
         raise ValueError(
-            f"edge_attr must have {edge_index.size(1)} rows to match edge_index, "
-            f"got {tuple(edge_attr.shape)}"
+            f"edge_attr must have {edge_index.size(1)} rows to match edge_index, got {tuple(edge_attr.shape)}"
         )
     if edge_index.size(1) == 0:
         return edge_index.long(), edge_attr

@@ -61,12 +61,8 @@ def point_sets(draw, max_n=14, grid=False):
         dtype=torch.float64,
     ).reshape(m, f)
     sort = draw(st.booleans())
-    bx = torch.tensor(
-        draw(st.lists(st.integers(0, num_b - 1), min_size=n, max_size=n)), dtype=torch.long
-    )
-    by = torch.tensor(
-        draw(st.lists(st.integers(0, num_b - 1), min_size=m, max_size=m)), dtype=torch.long
-    )
+    bx = torch.tensor(draw(st.lists(st.integers(0, num_b - 1), min_size=n, max_size=n)), dtype=torch.long)
+    by = torch.tensor(draw(st.lists(st.integers(0, num_b - 1), min_size=m, max_size=m)), dtype=torch.long)
     if sort:
         bx, by = bx.sort().values, by.sort().values
     r = draw(st.sampled_from([0.5, 1.0, 2.0, 3.0])) if grid else draw(st.floats(0.1, 6.0))

@@ -133,9 +133,7 @@ def _drop_collinear(line: np.ndarray, tolerance: float = 1e-6) -> np.ndarray:
 
 def _near_fraction(line: np.ndarray, others: list[np.ndarray], radius: float, step: float) -> float:
     n = max(2, int(np.ceil(polyline_length(line) / step)) + 1)
-    return float(
-        (distance_to_polylines(resample_polyline(line, n), others, radius) < radius).mean()
-    )
+    return float((distance_to_polylines(resample_polyline(line, n), others, radius) < radius).mean())
 
 
 def city_from_map_path(path: Path) -> str | None:
@@ -178,17 +176,13 @@ def read_av2_map(
             if seg.get(f"{side}_lane_mark_type", "NONE") in NO_MARK_TYPES:
                 continue
             line = bound[:, :2]
-            key, key_rev = (
-                np.round(x * 100).astype(np.int64).tobytes() for x in (line, line[::-1])
-            )
+            key, key_rev = (np.round(x * 100).astype(np.int64).tobytes() for x in (line, line[::-1]))
             if key in seen or key_rev in seen:
                 continue
             seen.add(key)
             dividers.append((f"lane:{seg_id}:{side}", line))
 
-    areas = [
-        (str(k), _xyz(a["area_boundary"])[:, :2]) for k, a in data.get("drivable_areas", {}).items()
-    ]
+    areas = [(str(k), _xyz(a["area_boundary"])[:, :2]) for k, a in data.get("drivable_areas", {}).items()]
     boundaries = drivable_area_boundaries([a for _, a in areas])
     if remove_boundary_dividers and boundaries:
         dividers = [(i, d) for i, d in dividers if _near_fraction(d, boundaries, 0.3, 0.5) < 0.5]

@@ -76,9 +76,7 @@ FORECASTING_TYPES: dict[str, AgentType] = {
 """Forecasting ``object_type`` values; anything else (background, unknown) is OTHER."""
 
 
-def finite_difference_velocity(
-    position: np.ndarray, valid: np.ndarray, timestamps: np.ndarray
-) -> np.ndarray:
+def finite_difference_velocity(position: np.ndarray, valid: np.ndarray, timestamps: np.ndarray) -> np.ndarray:
     """Velocities from positions: central differences where both neighbours are valid,
     one-sided where only one is, zero for isolated observations.
 
@@ -157,13 +155,9 @@ def read_av2_sensor_tracks(log_dir: str | Path, frame: str) -> Tracks:
         None,
     )
     if ann_path is None:
-        raise FileNotFoundError(
-            f"no annotations.feather or annotations_with_ego.feather in {log_dir}"
-        )
+        raise FileNotFoundError(f"no annotations.feather or annotations_with_ego.feather in {log_dir}")
     pose_cols = ["timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m"]
-    ann = _read_table(
-        ann_path, [*pose_cols, "track_uuid", "category", "length_m", "width_m", "height_m"]
-    )
+    ann = _read_table(ann_path, [*pose_cols, "track_uuid", "category", "length_m", "width_m", "height_m"])
     ego = _read_table(log_dir / "city_SE3_egovehicle.feather", pose_cols)
 
     times = np.unique(ann["timestamp_ns"])
@@ -259,11 +253,7 @@ def read_av2_forecasting_tracks(path: str | Path, frame: str | None = None) -> T
     ]
     t = _read_table(path, cols)
     num_steps = int(t["num_timestamps"][0])
-    dt = (
-        (float(t["end_timestamp"][0]) - float(t["start_timestamp"][0]))
-        * 1e-9
-        / max(num_steps - 1, 1)
-    )
+    dt = (float(t["end_timestamp"][0]) - float(t["start_timestamp"][0])) * 1e-9 / max(num_steps - 1, 1)
     track_col = t["track_id"].astype(str)
     ids, first = np.unique(track_col, return_index=True)
     ids = ids[np.argsort(first)]

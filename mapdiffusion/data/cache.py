@@ -54,12 +54,8 @@ def save_patches(path: str | Path, patches: list[MapPatch]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     num_points = patches[0].points.shape[1] if patches else 0
     arrays = {
-        "points": np.concatenate([p.points for p in patches])
-        if patches
-        else np.zeros((0, 0, 2), np.float32),
-        "classes": np.concatenate([p.classes for p in patches])
-        if patches
-        else np.zeros(0, np.int64),
+        "points": np.concatenate([p.points for p in patches]) if patches else np.zeros((0, 0, 2), np.float32),
+        "classes": np.concatenate([p.classes for p in patches]) if patches else np.zeros(0, np.int64),
         "mask": np.concatenate([p.mask for p in patches]) if patches else np.zeros(0, bool),
         "counts": np.array([len(p) for p in patches], dtype=np.int64),
         "origins": np.array([p.origin for p in patches], dtype=np.float64).reshape(-1, 2),
@@ -118,9 +114,7 @@ def cached_patches(
     """
     config = config or PatchConfig()
     sampler = sampler or PoseSampler()
-    path = (
-        Path(cache_dir) / f"{ref.name.replace(':', '_')}-{cache_key(ref, config, sampler)[:24]}.npz"
-    )
+    path = Path(cache_dir) / f"{ref.name.replace(':', '_')}-{cache_key(ref, config, sampler)[:24]}.npz"
     if path.exists():
         logger.debug("patch cache hit %s", path)
         return load_patches(path)

@@ -128,9 +128,7 @@ def _read_map(root: ET.Element, frame: str, source: str) -> MapData:
 
 def _dynamic_obstacles(root: ET.Element) -> list[ET.Element]:
     obstacles = root.findall("dynamicObstacle")
-    obstacles += [
-        o for o in root.findall("obstacle") if (o.findtext("role") or "").strip() == "dynamic"
-    ]
+    obstacles += [o for o in root.findall("obstacle") if (o.findtext("role") or "").strip() == "dynamic"]
     return obstacles
 
 
@@ -155,9 +153,7 @@ def _read_tracks(root: ET.Element, frame: str, source: str) -> Tracks:
             point = state.find("position/point")
             step = _exact(state, "time")
             if point is None or step is None:
-                logger.debug(
-                    "%s: obstacle %s has a state without exact position/time", source, ids[-1]
-                )
+                logger.debug("%s: obstacle %s has a state without exact position/time", source, ids[-1])
                 continue
             rows.append(
                 (
@@ -180,9 +176,7 @@ def _read_tracks(root: ET.Element, frame: str, source: str) -> Tracks:
     heading, valid = np.zeros(shape), np.zeros(shape, dtype=bool)
     position[agents, steps] = table[:, 2:4]
     heading[agents, steps] = table[:, 4]
-    velocity[agents, steps] = table[:, 5:6] * np.stack(
-        [np.cos(table[:, 4]), np.sin(table[:, 4])], -1
-    )
+    velocity[agents, steps] = table[:, 5:6] * np.stack([np.cos(table[:, 4]), np.sin(table[:, 4])], -1)
     valid[agents, steps] = True
     return Tracks(
         timestamps=(np.arange(num_steps) + first) * dt,

@@ -99,11 +99,7 @@ def _av2_sensor(root: Path) -> list[SceneRef]:
     refs = []
     for pose in _find(root / "av2" / "sensor", "city_SE3_egovehicle.feather"):
         log = pose.parent
-        ann = [
-            log / n
-            for n in ("annotations.feather", "annotations_with_ego.feather")
-            if (log / n).exists()
-        ]
+        ann = [log / n for n in ("annotations.feather", "annotations_with_ego.feather") if (log / n).exists()]
         maps = sorted((log / "map").glob("log_map_archive_*.json"))
         if not ann or len(maps) != 1:
             logger.warning("skipping %s: needs annotations and one map/log_map_archive_*.json", log)
@@ -111,8 +107,7 @@ def _av2_sensor(root: Path) -> list[SceneRef]:
         refs.append((log, (ann[0], pose, maps[0])))
     names = _short_names(SourceKind.AV2_SENSOR, [log for log, _ in refs])
     return [
-        SceneRef(n, SourceKind.AV2_SENSOR, log, files)
-        for n, (log, files) in zip(names, refs, strict=True)
+        SceneRef(n, SourceKind.AV2_SENSOR, log, files) for n, (log, files) in zip(names, refs, strict=True)
     ]
 
 
@@ -127,8 +122,7 @@ def _av2_forecasting(root: Path) -> list[SceneRef]:
         refs.append((folder, (parquet, maps[0])))
     names = _short_names(SourceKind.AV2_FORECASTING, [f for f, _ in refs])
     return [
-        SceneRef(n, SourceKind.AV2_FORECASTING, f, files)
-        for n, (f, files) in zip(names, refs, strict=True)
+        SceneRef(n, SourceKind.AV2_FORECASTING, f, files) for n, (f, files) in zip(names, refs, strict=True)
     ]
 
 
@@ -146,13 +140,10 @@ def discover_scenes(root: str | Path) -> list[SceneRef]:
 
     refs = _av2_sensor(root) + _av2_forecasting(root)
     for folder in sorted(root.glob("nuscenes*")):
-        refs += [
-            SceneRef(scene_name(p), SourceKind.NUSCENES, p, (p,)) for p in _find(folder, "sd_*.pkl")
-        ]
+        refs += [SceneRef(scene_name(p), SourceKind.NUSCENES, p, (p,)) for p in _find(folder, "sd_*.pkl")]
     for folder in sorted(root.glob("commonroad*")):
         refs += [
-            SceneRef(f"commonroad:{p.stem}", SourceKind.COMMONROAD, p, (p,))
-            for p in _find(folder, "*.xml")
+            SceneRef(f"commonroad:{p.stem}", SourceKind.COMMONROAD, p, (p,)) for p in _find(folder, "*.xml")
         ]
     repeated = [n for n, c in Counter(r.name for r in refs).items() if c > 1]
     if repeated:

@@ -136,9 +136,7 @@ def to_layout(
     n = len(points)
     classes = np.asarray(classes, dtype=np.int64)
     mask = np.ones(n, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
-    scores = (
-        np.ones(n, dtype=np.float32) if scores is None else np.asarray(scores, dtype=np.float32)
-    )
+    scores = np.ones(n, dtype=np.float32) if scores is None else np.asarray(scores, dtype=np.float32)
     for name, value in (("classes", classes), ("mask", mask), ("scores", scores)):
         if value.shape != (n,):
             raise ValueError(f"{name} must have shape ({n},), got {value.shape}")
@@ -195,14 +193,10 @@ def from_layout(prediction: Mapping[str, object], layout: Layout | str) -> Eleme
         else np.asarray(found["scores"], np.float32).reshape(-1)
     )
     if labels.shape != (n,) or scores.shape != (n,):
-        raise ValueError(
-            f"labels and scores must have shape ({n},), got {labels.shape} and {scores.shape}"
-        )
+        raise ValueError(f"labels and scores must have shape ({n},), got {labels.shape} and {scores.shape}")
     inverse = {label: cls for cls, label in LAYOUT_LABELS[layout].items()}
     unknown = sorted(set(labels.tolist()) - set(inverse))
     if unknown:
         raise ValueError(f"labels {unknown} are not {layout.value} ids {sorted(inverse)}")
     classes = np.array([int(inverse[label]) for label in labels.tolist()], dtype=np.int64)
-    return ElementArrays(
-        points=vectors, classes=classes, scores=scores, mask=np.ones(n, dtype=bool)
-    )
+    return ElementArrays(points=vectors, classes=classes, scores=scores, mask=np.ones(n, dtype=bool))

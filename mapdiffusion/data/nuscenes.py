@@ -69,11 +69,7 @@ class RestrictedUnpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str) -> Any:
         canonical = re.sub(r"^numpy\.core(?=\.|$)", "numpy._core", module)
         if (canonical, name) in _NUMPY_ALLOWED:
-            local = (
-                canonical
-                if hasattr(np, "_core")
-                else canonical.replace("numpy._core", "numpy.core")
-            )
+            local = canonical if hasattr(np, "_core") else canonical.replace("numpy._core", "numpy.core")
             return super().find_class(local, name)
         # protocol-2 pickles rebuild bytes with _codecs.encode, which only turns str into bytes
         builtin = module in ("builtins", "__builtin__")  # the latter in protocol < 3
@@ -167,18 +163,11 @@ def _tracks_from_dict(tracks: dict, sdc_id: str, timestamps: np.ndarray, frame: 
         if len(ok) != num_steps:
             raise ValueError(f"track {tid!r} has {len(ok)} steps, the scenario has {num_steps}")
         valid[k] = ok
-        position[k] = np.where(
-            ok[:, None], np.asarray(state["position"], dtype=np.float64)[:, :2], 0.0
-        )
-        velocity[k] = np.where(
-            ok[:, None], np.asarray(state["velocity"], dtype=np.float64)[:, :2], 0.0
-        )
+        position[k] = np.where(ok[:, None], np.asarray(state["position"], dtype=np.float64)[:, :2], 0.0)
+        velocity[k] = np.where(ok[:, None], np.asarray(state["velocity"], dtype=np.float64)[:, :2], 0.0)
         heading[k] = np.where(ok, np.asarray(state["heading"], dtype=np.float64).reshape(-1), 0.0)
         if ok.any():
-            size[k] = [
-                np.median(np.asarray(state[d]).reshape(-1)[ok])
-                for d in ("length", "width", "height")
-            ]
+            size[k] = [np.median(np.asarray(state[d]).reshape(-1)[ok]) for d in ("length", "width", "height")]
         types[k] = TRACK_TYPES.get(str(tracks[tid].get("type")), AgentType.OTHER)
     return Tracks(
         timestamps=timestamps,

@@ -50,9 +50,7 @@ class PatchConfig:
         for name in ("x_range", "y_range"):
             lo, hi = (float(v) for v in getattr(self, name))
             if not lo < hi:
-                raise ValueError(
-                    f"{name} must be (min, max) with min < max, got {getattr(self, name)}"
-                )
+                raise ValueError(f"{name} must be (min, max) with min < max, got {getattr(self, name)}")
             object.__setattr__(self, name, (lo, hi))
         if int(self.num_points) < 2:
             raise ValueError(f"num_points must be >= 2, got {self.num_points}")
@@ -118,9 +116,7 @@ class MapPatch:
         classes = np.asarray(self.classes, dtype=np.int64).reshape(-1)
         mask = np.asarray(self.mask, dtype=bool).reshape(-1)
         if classes.shape != (n,) or mask.shape != (n,):
-            raise ValueError(
-                f"classes and mask must have shape ({n},), got {classes.shape} and {mask.shape}"
-            )
+            raise ValueError(f"classes and mask must have shape ({n},), got {classes.shape} and {mask.shape}")
         origin = np.asarray(self.origin, dtype=np.float64).reshape(-1)
         if origin.shape != (2,):
             raise ValueError(f"origin must have shape (2,), got {origin.shape}")
@@ -171,12 +167,7 @@ class _MapIndex:
 def _pieces(local: np.ndarray, cls: ElementClass, config: PatchConfig) -> list[np.ndarray]:
     (xmin, xmax), (ymin, ymax) = config.x_range, config.y_range
     closed = len(local) > 3 and np.array_equal(local[0], local[-1])
-    inside = (
-        (local[:, 0] >= xmin)
-        & (local[:, 0] <= xmax)
-        & (local[:, 1] >= ymin)
-        & (local[:, 1] <= ymax)
-    )
+    inside = (local[:, 0] >= xmin) & (local[:, 0] <= xmax) & (local[:, 1] >= ymin) & (local[:, 1] <= ymax)
     if inside.all():
         return [local]
     if cls == ElementClass.PED_CROSSING and closed:
@@ -304,9 +295,7 @@ def stack_patches(patches: Sequence[MapPatch], num_elements: int | None = None) 
         raise ValueError("patches must hold at least one MapPatch")
     num_points = {p.points.shape[1] for p in patches}
     if len(num_points) != 1:
-        raise ValueError(
-            f"all patches must have the same number of points P, got {sorted(num_points)}"
-        )
+        raise ValueError(f"all patches must have the same number of points P, got {sorted(num_points)}")
     largest = max(len(p) for p in patches)
     n = largest if num_elements is None else int(num_elements)
     if largest > n:

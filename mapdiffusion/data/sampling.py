@@ -92,14 +92,10 @@ class PoseSampler:
         if self.max_poses is not None and len(chosen) > self.max_poses:
             keep = np.sort(rng.choice(len(chosen), size=int(self.max_poses), replace=False))
             chosen = [chosen[k] for k in keep]
-        return [
-            Pose(a, t, tracks.position[a, t].copy(), float(tracks.heading[a, t])) for a, t in chosen
-        ]
+        return [Pose(a, t, tracks.position[a, t].copy(), float(tracks.heading[a, t])) for a, t in chosen]
 
 
-def patches_at(
-    scene: Scene, poses: Sequence[Pose], config: PatchConfig | None = None
-) -> list[MapPatch]:
+def patches_at(scene: Scene, poses: Sequence[Pose], config: PatchConfig | None = None) -> list[MapPatch]:
     """Cut a patch of ``scene.map`` at each pose."""
     if not poses:
         return []

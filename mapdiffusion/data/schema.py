@@ -90,9 +90,7 @@ class MapData:
                 f"for {len(elements)} elements"
             )
         classes = tuple(ElementClass(int(c)) for c in self.classes)
-        areas = tuple(
-            _as_points(a, f"drivable_areas[{i}]", 3) for i, a in enumerate(self.drivable_areas)
-        )
+        areas = tuple(_as_points(a, f"drivable_areas[{i}]", 3) for i, a in enumerate(self.drivable_areas))
         if self.element_ids is not None:
             if len(self.element_ids) != len(elements):
                 raise ValueError(
@@ -185,9 +183,7 @@ class Tracks:
             raise ValueError(f"type must hold AgentType values {sorted(known)}, got {set(types)}")
         size = np.asarray(self.size, dtype=np.float64)
         if size.ndim != 2 or size.shape[0] != num_agents or size.shape[1] not in (2, 3):
-            raise ValueError(
-                f"size must have shape ({num_agents}, 2) or ({num_agents}, 3), got {size.shape}"
-            )
+            raise ValueError(f"size must have shape ({num_agents}, 2) or ({num_agents}, 3), got {size.shape}")
         ids = tuple(str(i) for i in self.track_ids)
         if len(ids) != num_agents:
             raise ValueError(f"track_ids must have {num_agents} entries, got {len(ids)}")

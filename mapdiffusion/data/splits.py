@@ -47,9 +47,7 @@ def split_of(ref: SceneRef) -> Split | None:
     return None
 
 
-def split_scenes(
-    refs: Sequence[SceneRef], split: Split | str, *, strict: bool = True
-) -> list[SceneRef]:
+def split_scenes(refs: Sequence[SceneRef], split: Split | str, *, strict: bool = True) -> list[SceneRef]:
     """The scenes of one split, in the order of :data:`BENCHMARK_SPLIT`.
 
     Args:

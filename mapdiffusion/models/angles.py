@@ -7,9 +7,7 @@ import math
 import torch
 
 
-def wrap_angle(
-    angle: torch.Tensor, min_val: float = -math.pi, max_val: float = math.pi
-) -> torch.Tensor:
+def wrap_angle(angle: torch.Tensor, min_val: float = -math.pi, max_val: float = math.pi) -> torch.Tensor:
     """Wrap angles (rad) into ``[min_val, max_val)``.
 
     ``min_val + (angle + max_val) mod (max_val - min_val)``, which for the default range maps

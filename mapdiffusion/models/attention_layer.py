@@ -112,8 +112,7 @@ class AttentionLayer(nn.Module):
             raise ValueError(f"edge_index must have shape (2, E), got {tuple(edge_index.shape)}")
         if r is not None and r.size(0) != edge_index.size(1):
             raise ValueError(
-                f"r must have shape ({edge_index.size(1)}, H) to match edge_index, "
-                f"got {tuple(r.shape)}"
+                f"r must have shape ({edge_index.size(1)}, H) to match edge_index, got {tuple(r.shape)}"
             )
         if self.has_pos_emb and r is not None:
             r = self.attn_prenorm_r(r)
@@ -140,8 +139,6 @@ class AttentionLayer(nn.Module):
         sim = (q_i * k_j).sum(dim=-1) * self.scale  # (E, heads)
         attn = self.attn_drop(scatter_softmax(sim, dst, dim=0, dim_size=x_dst.size(0)))
         messages = v_j * rearrange(attn, "e h -> e h 1")
-        agg = rearrange(
-            scatter_sum(messages, dst, dim=0, dim_size=x_dst.size(0)), "n h d -> n (h d)"
-        )
+        agg = rearrange(scatter_sum(messages, dst, dim=0, dim_size=x_dst.size(0)), "n h d -> n (h d)")
         gate = torch.sigmoid(self.to_g(torch.cat([agg, x_dst], dim=-1)))
         return self.to_out(agg + gate * (self.to_s(x_dst) - agg))

@@ -54,9 +54,7 @@ class FourierEmbedding(nn.Module):
             )
             for _ in range(input_dim)
         )
-        self.to_out = nn.Sequential(
-            nn.LayerNorm(hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim)
-        )
+        self.to_out = nn.Sequential(nn.LayerNorm(hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim))
         self.apply(weight_init)
 
     def forward(

@@ -71,9 +71,7 @@ def _class_name(value: int | str | enum.Enum, class_names: Sequence[str], index:
         return value.upper()
     code = int(value)
     if not 0 <= code < len(class_names):
-        raise ValueError(
-            f"classes[{index}] = {code} is outside class_names (0..{len(class_names) - 1})"
-        )
+        raise ValueError(f"classes[{index}] = {code} is outside class_names (0..{len(class_names) - 1})")
     return class_names[code].upper()
 
 
@@ -158,8 +156,7 @@ def map_to_heterodata(
     """
     if len(polylines) != len(classes):
         raise ValueError(
-            f"polylines and classes must have the same length, got {len(polylines)} and "
-            f"{len(classes)}"
+            f"polylines and classes must have the same length, got {len(polylines)} and {len(classes)}"
         )
     if encodings is None:
         if dataset not in DEFAULT_ENCODINGS:
@@ -221,9 +218,7 @@ def map_to_heterodata(
     pt.side = codes_of("point_side").repeat_interleave(counts)
 
     polygon_of_point = torch.arange(num, device=device).repeat_interleave(counts)
-    data[PT2PL].edge_index = torch.stack(
-        [torch.arange(pt.num_nodes, device=device), polygon_of_point]
-    )
+    data[PT2PL].edge_index = torch.stack([torch.arange(pt.num_nodes, device=device), polygon_of_point])
     edge_index, edge_type = _topology(num, successors, left_neighbors, right_neighbors)
     data[PL2PL].edge_index, data[PL2PL].type = edge_index.to(device), edge_type.to(device)
     return data

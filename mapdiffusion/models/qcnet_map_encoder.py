@@ -55,11 +55,7 @@ def relative_descriptors(
     Raises:
         ValueError: ``C`` is not 2 or 3, or the two position sets differ in ``C``.
     """
-    if (
-        pos_src.dim() != 2
-        or pos_src.size(1) not in (2, 3)
-        or pos_dst.shape[1:] != pos_src.shape[1:]
-    ):
+    if pos_src.dim() != 2 or pos_src.size(1) not in (2, 3) or pos_dst.shape[1:] != pos_src.shape[1:]:
         raise ValueError(
             "pos_src and pos_dst must have shapes (N_src, C) and (N_dst, C) with C in (2, 3), "
             f"got {tuple(pos_src.shape)} and {tuple(pos_dst.shape)}"
@@ -123,8 +119,7 @@ class QCNetMapEncoder(nn.Module):
         vocab = dataset_vocabulary(dataset)
         if input_dim not in vocab.input_dims:
             raise ValueError(
-                f"input_dim must be one of {vocab.input_dims} for dataset {dataset!r}, "
-                f"got {input_dim}"
+                f"input_dim must be one of {vocab.input_dims} for dataset {dataset!r}, got {input_dim}"
             )
         self.dataset = dataset
         self.input_dim = input_dim
@@ -230,9 +225,7 @@ class QCNetMapEncoder(nn.Module):
         x_pl = repeat(x_pl, "n h -> n t h", t=self.num_historical_steps).contiguous()
         return {"x_pt": x_pt, "x_pl": x_pl}
 
-    def pl2pl_edges(
-        self, data: HeteroData, pos_pl: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def pl2pl_edges(self, data: HeteroData, pos_pl: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The pl2pl edges: lane topology merged with the ``pl2pl_radius`` proximity graph.
 
         Radius edges get type ``NONE``; an edge present in both keeps the larger (topology) type.

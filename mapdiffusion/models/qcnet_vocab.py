@@ -118,6 +118,4 @@ def dataset_vocabulary(dataset: str) -> DatasetVocabulary:
     try:
         return DATASET_VOCABULARIES[dataset]
     except KeyError:
-        raise ValueError(
-            f"dataset must be one of {sorted(DATASET_VOCABULARIES)}, got {dataset!r}"
-        ) from None
+        raise ValueError(f"dataset must be one of {sorted(DATASET_VOCABULARIES)}, got {dataset!r}") from None

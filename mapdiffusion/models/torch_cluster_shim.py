@@ -37,9 +37,7 @@ def install_torch_cluster_shim(replace: bool = False) -> ModuleType:
         return current
     if current is None and not replace and importlib.util.find_spec(MODULE_NAME) is not None:
         return importlib.import_module(MODULE_NAME)
-    shim = ModuleType(
-        MODULE_NAME, "mapdiffusion stand-in for torch_cluster (radius, radius_graph)."
-    )
+    shim = ModuleType(MODULE_NAME, "mapdiffusion stand-in for torch_cluster (radius, radius_graph).")
     shim.radius = graph.radius  # type: ignore[attr-defined]
     shim.radius_graph = graph.radius_graph  # type: ignore[attr-defined]
     shim.__all__ = ["radius", "radius_graph"]  # type: ignore[attr-defined]

@@ -1,7 +1,14 @@
 import numpy as np
 import pytest
 
-from mapdiffusion.bench.map_data import AGENT_DIM, AGENT_SCALE, HISTORY_STEPS, PatchSet, agent_tokens, simulate
+from mapdiffusion.bench.map_data import (
+    AGENT_DIM,
+    AGENT_SCALE,
+    HISTORY_STEPS,
+    PatchSet,
+    agent_tokens,
+    simulate,
+)
 from mapdiffusion.cli import build_parser
 from mapdiffusion.data import AgentType, PatchConfig, Tracks
 from mapdiffusion.synthetic import synthetic_batch
@@ -18,9 +25,15 @@ def _tracks():
     valid = np.ones((3, t), bool)
     valid[2, :25] = False  # seen only in the last 5 steps
     return Tracks(
-        timestamps=np.arange(t) * 0.1, position=pos, heading=np.zeros((3, t)), velocity=np.zeros((3, t, 2)),
-        valid=valid, type=np.array([int(AgentType.VEHICLE)] * 2 + [int(AgentType.PEDESTRIAN)]),
-        size=np.ones((3, 2)), track_ids=["a", "b", "c"], frame="test",
+        timestamps=np.arange(t) * 0.1,
+        position=pos,
+        heading=np.zeros((3, t)),
+        velocity=np.zeros((3, t, 2)),
+        valid=valid,
+        type=np.array([int(AgentType.VEHICLE)] * 2 + [int(AgentType.PEDESTRIAN)]),
+        size=np.ones((3, 2)),
+        track_ids=["a", "b", "c"],
+        frame="test",
     )
 
 
@@ -41,8 +54,14 @@ def test_agent_tokens_hold_the_history_of_agents_seen_in_the_crop():
 def test_simulate_keeps_classes_of_false_positives():
     batch = synthetic_batch(6, seed=0)
     n = batch.points.shape[1]
-    patches = PatchSet(batch.points, batch.element_mask, np.where(batch.element_mask, batch.classes, 0),
-                       np.zeros((6, 1, AGENT_DIM), np.float32), np.zeros((6, 1), bool), np.array(["s"] * 6))
+    patches = PatchSet(
+        batch.points,
+        batch.element_mask,
+        np.where(batch.element_mask, batch.classes, 0),
+        np.zeros((6, 1, AGENT_DIM), np.float32),
+        np.zeros((6, 1), bool),
+        np.array(["s"] * 6),
+    )
     sim = simulate(patches, 1.0, "false_positive", seed=0, false_positive_rate=5.0)
     assert sim.online.shape[1] > n and sim.online_mask[:, n:].any()
     np.testing.assert_array_equal(sim.classes[:, :n][sim.joint], patches.classes[sim.joint])

@@ -51,9 +51,7 @@ def write_av2_map(path: Path) -> Path:
             }
     # the shared boundary must be identical in A and B (as in av2): copy A's left to B's right
     for part in (0, 1):
-        segments[str(20 + part)]["right_lane_boundary"] = segments[str(10 + part)][
-            "left_lane_boundary"
-        ]
+        segments[str(20 + part)]["right_lane_boundary"] = segments[str(10 + part)]["left_lane_boundary"]
     areas = {
         "1": {"id": 1, "area_boundary": _pts([(0, 0), (100, 0), (100, 7), (0, 7)])},
         "2": {"id": 2, "area_boundary": _pts([(100, 0), (200, 0), (200, 7), (100, 7)])},
@@ -63,9 +61,7 @@ def write_av2_map(path: Path) -> Path:
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(
-        json.dumps(
-            {"lane_segments": segments, "drivable_areas": areas, "pedestrian_crossings": crossings}
-        )
+        json.dumps({"lane_segments": segments, "drivable_areas": areas, "pedestrian_crossings": crossings})
     )
     return path
 
@@ -341,9 +337,7 @@ def _cr_state(step, x, y, theta, v):
 
 def write_commonroad(path: Path, version: str = "2020a") -> Path:
     """Two adjacent lanelets; a car at 10 m/s heading +x (steps 0-5) and a static obstacle."""
-    states = "".join(
-        f"<state>{_cr_state(k, 10 + 1.0 * k, 1.75, 0.0, 10.0)}</state>" for k in range(1, 6)
-    )
+    states = "".join(f"<state>{_cr_state(k, 10 + 1.0 * k, 1.75, 0.0, 10.0)}</state>" for k in range(1, 6))
     car_body = (
         "<type>car</type><shape><rectangle><length>4.5</length><width>1.8</width></rectangle>"
         f"</shape><initialState>{_cr_state(0, 10.0, 1.75, 0.0, 10.0)}</initialState>"

@@ -117,9 +117,7 @@ def test_frame_forecasting_vehicles_follow_lanes(real_scenes):
 
 
 @pytest.mark.realdata
-@pytest.mark.parametrize(
-    "name", ["av2-sensor:7fab2350", "av2-sensor:adcf7d18", "av2-forecasting:0a1e6f0a"]
-)
+@pytest.mark.parametrize("name", ["av2-sensor:7fab2350", "av2-sensor:adcf7d18", "av2-forecasting:0a1e6f0a"])
 def test_real_headings_agree_with_velocities(real_scenes, name):
     tracks = real_scenes[name].tracks
     fast = tracks.valid & (tracks.speed > 2.0)

@@ -25,9 +25,7 @@ def test_finite_difference_uses_only_valid_neighbours():
     valid = np.array([[True, True, False, True, True]])
     vel = av2_tracks.finite_difference_velocity(pos, valid, t)
     assert np.allclose(vel[0, :, 0], [10.0, 10.0, 0.0, 10.0, 10.0])
-    isolated = av2_tracks.finite_difference_velocity(
-        pos, np.array([[False, True, False, False, False]]), t
-    )
+    isolated = av2_tracks.finite_difference_velocity(pos, np.array([[False, True, False, False, False]]), t)
     assert np.allclose(isolated, 0.0)
 
 

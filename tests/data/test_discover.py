@@ -37,9 +37,7 @@ def test_names_grow_when_short_ids_collide(synthetic_root, synth):
 
 def test_incomplete_logs_are_skipped_and_lookups_are_strict(synthetic_root, caplog):
     (synthetic_root / "av2" / "sensor" / "33333333-x").mkdir()
-    (synthetic_root / "av2" / "sensor" / "33333333-x" / "city_SE3_egovehicle.feather").write_bytes(
-        b""
-    )
+    (synthetic_root / "av2" / "sensor" / "33333333-x" / "city_SE3_egovehicle.feather").write_bytes(b"")
     refs = discover_scenes(synthetic_root)
     assert "33333333" not in " ".join(r.name for r in refs) and "skipping" in caplog.text
     assert find_scene(refs, "nuscenes:99").name == "nuscenes:9999"
@@ -69,9 +67,7 @@ def test_real_layout_names(shared_data):
 
 
 @pytest.mark.realdata
-def test_a_symlinked_copy_of_the_layout_is_found_and_loads_the_same(
-    shared_data, tmp_path, real_scenes
-):
+def test_a_symlinked_copy_of_the_layout_is_found_and_loads_the_same(shared_data, tmp_path, real_scenes):
     log = next((shared_data / "av2" / "sensor").glob("adcf7d18*"))
     pkl = next((shared_data / "nuscenes_mini").glob("*scene-0757.pkl"))
     root = tmp_path / "other"
@@ -85,8 +81,7 @@ def test_a_symlinked_copy_of_the_layout_is_found_and_loads_the_same(
         copy, original = ref.load(), real_scenes[ref.name]
         assert copy.map.frame == original.map.frame and len(copy.map) == len(original.map)
         assert all(
-            np.array_equal(a, b)
-            for a, b in zip(copy.map.elements, original.map.elements, strict=True)
+            np.array_equal(a, b) for a, b in zip(copy.map.elements, original.map.elements, strict=True)
         )
         assert copy.tracks.track_ids == original.tracks.track_ids
         assert np.array_equal(copy.tracks.position, original.tracks.position)

@@ -80,9 +80,7 @@ def test_clipped_pieces_lie_inside_the_rect_and_on_the_line(line):
 @given(polylines, arrays(np.float64, st.tuples(st.integers(1, 8), st.just(2)), elements=coords))
 def test_distance_to_polylines_matches_brute_force(line, points):
     fast = g.distance_to_polylines(points, [line])
-    assert np.allclose(
-        fast, _brute_distance(points, line), atol=0.05 + 1e-3 * g.polyline_length(line)
-    )
+    assert np.allclose(fast, _brute_distance(points, line), atol=0.05 + 1e-3 * g.polyline_length(line))
     capped = g.distance_to_polylines(points, [line], max_distance=5.0)
     near = fast <= 5.0
     assert np.allclose(capped[near], fast[near])
@@ -91,9 +89,7 @@ def test_distance_to_polylines_matches_brute_force(line, points):
 
 def test_distance_edge_cases():
     assert np.isinf(g.distance_to_polylines(np.zeros((2, 2)), [])).all()
-    assert g.distance_to_polylines(np.array([[3.0, 4.0]]), [np.zeros((1, 2))])[0] == pytest.approx(
-        5
-    )
+    assert g.distance_to_polylines(np.array([[3.0, 4.0]]), [np.zeros((1, 2))])[0] == pytest.approx(5)
     with pytest.raises(ValueError, match=r"points must have shape \(M, 2\)"):
         g.distance_to_polylines(np.zeros(3), [np.zeros((2, 2))])
 

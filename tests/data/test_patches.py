@@ -105,9 +105,7 @@ def test_all_pieces_lie_in_the_crop_and_are_long_enough():
     rng = np.random.default_rng(1)
     lines = [np.cumsum(rng.normal(size=(30, 2)) * 5, axis=0) for _ in range(40)]
     config = PatchConfig(x_range=(-20, 40), y_range=(-10, 10), num_points=11, min_length=2.0)
-    patch = extract_patch(
-        _map(lines, [ElementClass.BOUNDARY] * 40), np.array([3.0, -2.0]), 0.7, config
-    )
+    patch = extract_patch(_map(lines, [ElementClass.BOUNDARY] * 40), np.array([3.0, -2.0]), 0.7, config)
     assert len(patch) > 10 and patch.points.shape[1] == 11
     assert (patch.points[..., 0] >= -20 - 1e-4).all() and (patch.points[..., 0] <= 40 + 1e-4).all()
     assert (np.abs(patch.points[..., 1]) <= 10 + 1e-4).all()

@@ -42,9 +42,7 @@ def test_poses_come_from_moving_vehicles_and_the_ego():
     assert tracks == {0, 2}  # not the slow car, not the pedestrian
     assert all(p.time_index >= 10 for p in poses if p.track_index == 2)
     assert len(poses) == 40 + 30
-    assert {
-        p.track_index for p in PoseSampler(stride=1, include_ego=False).poses(_scene().tracks)
-    } == {2}
+    assert {p.track_index for p in PoseSampler(stride=1, include_ego=False).poses(_scene().tracks)} == {2}
     walkers = PoseSampler(stride=1, agent_types=[AgentType.PEDESTRIAN], include_ego=False)
     assert {p.track_index for p in walkers.poses(_scene().tracks)} == {3}
 
@@ -55,9 +53,7 @@ def test_stride_seed_and_max_poses():
     steps = [p.time_index for p in strided if p.track_index == 0]
     assert len(steps) == 4 and set(np.diff(steps)) == {10}
     again = PoseSampler(stride=10, seed=3).poses(tracks)
-    assert [(p.track_index, p.time_index) for p in again] == [
-        (p.track_index, p.time_index) for p in strided
-    ]
+    assert [(p.track_index, p.time_index) for p in again] == [(p.track_index, p.time_index) for p in strided]
     offsets = {PoseSampler(stride=10, seed=s).poses(tracks)[0].time_index for s in range(20)}
     assert len(offsets) > 1  # the seed moves the offset
     capped = PoseSampler(stride=1, max_poses=7, seed=1).poses(tracks)

@@ -14,9 +14,7 @@ from mapdiffusion.models.angles import angle_between_2d_vectors, wrap_angle
 def test_wrap_angle_range_and_pi():
     a = torch.tensor([0.0, math.pi, -math.pi, 3 * math.pi / 2, -3 * math.pi / 2, 7.0])
     w = wrap_angle(a)
-    torch.testing.assert_close(
-        w[:5], torch.tensor([0.0, -math.pi, -math.pi, -math.pi / 2, math.pi / 2])
-    )
+    torch.testing.assert_close(w[:5], torch.tensor([0.0, -math.pi, -math.pi, -math.pi / 2, math.pi / 2]))
     assert ((w >= -math.pi) & (w < math.pi)).all()
 
 
@@ -24,10 +22,7 @@ def test_wrap_angle_range_and_pi():
 def test_wrap_angle_preserves_direction(a):
     w = wrap_angle(torch.tensor(a, dtype=torch.float64))
     assert -math.pi <= float(w) < math.pi
-    assert (
-        abs(math.cos(float(w)) - math.cos(a)) < 1e-9
-        and abs(math.sin(float(w)) - math.sin(a)) < 1e-9
-    )
+    assert abs(math.cos(float(w)) - math.cos(a)) < 1e-9 and abs(math.sin(float(w)) - math.sin(a)) < 1e-9
 
 
 def test_angle_between_2d_vectors_signs():

@@ -41,9 +41,7 @@ def test_fields_by_hand():
     assert pl.is_intersection.tolist() == [PolygonIsIntersection.NONE] * 2
     assert pl.type.dtype == pt.type.dtype == pt.side.dtype == torch.uint8
     torch.testing.assert_close(pt.position, torch.tensor([[0.0, 0.0], [3.0, 4.0], [1.0, 1.0]]))
-    torch.testing.assert_close(
-        pt.orientation, torch.tensor([math.atan2(4, 3), math.pi / 2, math.pi])
-    )
+    torch.testing.assert_close(pt.orientation, torch.tensor([math.atan2(4, 3), math.pi / 2, math.pi]))
     torch.testing.assert_close(pt.magnitude, torch.tensor([5.0, 6.0, 1.0]))
     assert pt.type.tolist() == [PointType.CENTERLINE] * 2 + [PointType.CROSSWALK]
     assert pt.side.tolist() == [PointSide.CENTER] * 3
@@ -68,9 +66,7 @@ def test_class_inputs_ints_names_enums_and_custom_names():
         == c["map_point"].type.tolist()
         == [ElementType.DIVIDER, ElementType.BOUNDARY, ElementType.PED_CROSSING]
     )
-    d = map_to_heterodata(
-        lines[:1], ["divider"], encodings={"DIVIDER": ElementEncoding(1, 5, 0, 1)}
-    )
+    d = map_to_heterodata(lines[:1], ["divider"], encodings={"DIVIDER": ElementEncoding(1, 5, 0, 1)})
     assert (
         d["map_polygon"].type.item(),
         d["map_point"].type.item(),
@@ -114,13 +110,9 @@ def test_empty_map():
 
 
 def test_batching_offsets_edges_per_node_type():
-    one = map_to_heterodata(
-        [np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])] * 2, [3, 3], successors=[(0, 1)]
-    )
+    one = map_to_heterodata([np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])] * 2, [3, 3], successors=[(0, 1)])
     empty = map_to_heterodata([], [])
-    two = map_to_heterodata(
-        [np.array([[0.0, 0.0], [0.0, 1.0]])] * 3, [0, 1, 2], successors=[(1, 2)]
-    )
+    two = map_to_heterodata([np.array([[0.0, 0.0], [0.0, 1.0]])] * 3, [0, 1, 2], successors=[(1, 2)])
     batch = Batch.from_data_list([one, empty, two])
     assert batch["map_polygon"].batch.tolist() == [0, 0, 2, 2, 2]
     assert batch["map_point"].batch.tolist() == [0, 0, 0, 0, 2, 2, 2]
@@ -158,6 +150,4 @@ def test_tensor_polylines_stay_differentiable():
     model = QCNetMapEncoder("argoverse_v2", 2, 8, 2, 20.0, 2, 1, 2, 4, 0.0)
     model(data)["x_pl"].sum().backward()
     for line in lines:
-        assert (
-            line.grad is not None and torch.isfinite(line.grad).all() and line.grad.abs().sum() > 0
-        )
+        assert line.grad is not None and torch.isfinite(line.grad).all() and line.grad.abs().sum() > 0

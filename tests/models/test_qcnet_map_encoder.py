@@ -189,9 +189,7 @@ def test_submodules_called_in_upstream_order(scene, encoder):
     model = encoder()
     order = []
     for name in UPSTREAM_CALL_ORDER:
-        model.get_submodule(name).register_forward_pre_hook(
-            lambda _m, _a, name=name: order.append(name)
-        )
+        model.get_submodule(name).register_forward_pre_hook(lambda _m, _a, name=name: order.append(name))
     model(scene(4))
     assert order == UPSTREAM_CALL_ORDER
 
