@@ -30,7 +30,6 @@ vectors, and the host's minADE/minFDE fed the refined, the raw online and the gr
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from _prediction_samples import DATA, FUT, NUM_POINTS, load_samples  # examples/ is on sys.path
 from einops import rearrange, repeat
 
 from mapdiffusion import DenoiserConfig, MapDiffusion
@@ -49,9 +49,7 @@ from mapdiffusion.models.vectornet_predictor import (
     trajectory_loss,
 )
 
-HIST, FUT, STEP, DT = 10, 15, 2, 0.2  # 2 s history, 3 s future, every 2nd 10 Hz step (s)
-NUM_POINTS, NUM_CLASSES = 11, 4  # points per map element; ElementClass values
-DATA = Path(os.environ.get("MAPDIFFUSION_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+NUM_CLASSES = 4  # ElementClass values
 
 
 @dataclass
@@ -67,85 +65,6 @@ class Samples:
     future_mask: np.ndarray  # (S, FUT)
     origin: np.ndarray  # (S, 2) the agent now
     heading: np.ndarray  # (S,) the agent's yaw now (rad)
-
-
-def real_samples(root: Path, split: str, poses_per_scene: int, seed: int) -> list[dict]:
-    """Poses on moving tracks with a full history; their patches, histories and futures."""
-    from mapdiffusion.data import PatchConfig, PoseSampler, discover_scenes, patches_at, split_scenes
-    from mapdiffusion.geometry import to_local
-
-    rng = np.random.default_rng(seed)
-    out = []
-    for ref in split_scenes(discover_scenes(root), split, strict=False):
-        scene = ref.load()
-        tracks = scene.tracks
-        poses = [
-            p
-            for p in PoseSampler(stride=5, min_speed=2.0, seed=seed).poses(tracks)
-            if p.time_index >= HIST * STEP
-            and tracks.valid[p.track_index, p.time_index - HIST * STEP : p.time_index + 1 : STEP].all()
-        ]
-        if len(poses) > poses_per_scene:
-            poses = [poses[i] for i in np.sort(rng.choice(len(poses), poses_per_scene, replace=False))]
-        for pose, patch in zip(poses, patches_at(scene, poses, PatchConfig(num_points=NUM_POINTS))):
-            a, t = pose.track_index, pose.time_index
-            hist_t = t + STEP * np.arange(-HIST, 1)
-            fut_t = t + STEP * np.arange(1, FUT + 1)
-            inside = fut_t < tracks.num_steps
-            fut_t = np.minimum(fut_t, tracks.num_steps - 1)
-            fut_mask = inside & tracks.valid[a, fut_t]
-            if fut_mask.sum() < 5 or len(patch) == 0:
-                continue
-            history = to_local(tracks.position[a, hist_t], pose.origin, pose.heading)
-            future = to_local(tracks.position[a, fut_t], pose.origin, pose.heading)
-            out.append(
-                dict(
-                    points=patch.points,
-                    classes=patch.classes,
-                    history=history,
-                    future=future,
-                    future_mask=fut_mask,
-                    origin=np.zeros(2),
-                    heading=0.0,
-                )
-            )
-    return out
-
-
-def synthetic_samples(num: int, seed: int) -> list[dict]:
-    """Synthetic roads; the agent drives along a random lane centerline at 4-12 m/s."""
-    from mapdiffusion.synthetic import CENTERLINE, synthetic_batch
-
-    batch = synthetic_batch(num, NUM_POINTS, seed=seed)
-    rng = np.random.default_rng(seed)
-    out = []
-    for i in range(num):
-        lanes = np.flatnonzero(batch.element_mask[i] & (batch.classes[i] == CENTERLINE))
-        if lanes.size == 0:
-            continue
-        lane = batch.points[i, rng.choice(lanes)].astype(np.float64)
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(lane, axis=0), axis=-1))])
-        s_now, speed = rng.uniform(0.3, 0.6) * arc[-1], rng.uniform(4.0, 12.0)
-
-        def at(s, arc=arc, lane=lane):
-            return np.stack([np.interp(s, arc, lane[:, 0]), np.interp(s, arc, lane[:, 1])], -1)
-
-        s_hist = s_now + speed * DT * np.arange(-HIST, 1)
-        s_fut = s_now + speed * DT * np.arange(1, FUT + 1)
-        tangent = at(s_now + 0.5) - at(s_now - 0.5)
-        n = int(batch.element_mask[i].sum())
-        out.append(
-            dict(
-                points=batch.points[i, :n],
-                classes=batch.classes[i, :n],
-                history=at(np.maximum(s_hist, 0.0)),
-                future=at(s_fut),
-                future_mask=s_fut <= arc[-1],
-                origin=at(s_now),
-                heading=float(np.arctan2(tangent[1], tangent[0])),
-            )
-        )
-    return out
 
 
 def assemble(items: list[dict], seed: int) -> Samples:
@@ -254,17 +173,7 @@ def main() -> None:
     torch.manual_seed(args.seed)
     start = time.perf_counter()
 
-    try:
-        train_items, test_items = (
-            real_samples(args.data, "train", 80, args.seed),
-            real_samples(args.data, "test", 40, args.seed + 1),
-        )
-        if not train_items or not test_items:
-            raise FileNotFoundError(f"no usable scenes under {args.data}")
-        source = f"real tracks and maps from {args.data}"
-    except (FileNotFoundError, ImportError, ValueError) as error:
-        train_items, test_items = synthetic_samples(512, args.seed), synthetic_samples(128, args.seed + 1)
-        source = f"synthetic roads ({error})"
+    train_items, test_items, source = load_samples(args.data, args.seed)
     train, test = assemble(train_items, args.seed), assemble(test_items, args.seed + 1)
     print(
         f"data: {source}\n  {len(train.mask)} train / {len(test.mask)} test samples, "
