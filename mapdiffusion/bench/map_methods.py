@@ -130,11 +130,22 @@ def _trim(mask: torch.Tensor) -> int:
     return int(valid.max()) + 1 if len(valid) else 1
 
 
-def _batches(mask: np.ndarray, size: int):
-    """Index arrays of patches with similar element counts, so batches carry little padding."""
-    order = np.argsort(mask.sum(1), kind="stable")
+def _batch_inputs(method, patches, online, online_mask, classes, size: int):
+    """Batches of patches with similar element counts (little padding), trimmed to the slots they use.
+
+    Yields ``(index, n, online (b, n, P, 2), keyword inputs of refine/sample)``.
+    """
+    order = np.argsort(online_mask.sum(1), kind="stable")
     for s in range(0, len(order), size):
-        yield order[s : s + size]
+        sl = order[s : s + size]
+        em = torch.as_tensor(online_mask[sl])
+        n = _trim(em)
+        kw = dict(element_mask=em[:, :n], element_class=torch.as_tensor(classes[sl, :n]))
+        if method.agents:
+            kw.update(
+                cond=torch.as_tensor(patches.agents[sl]), cond_mask=torch.as_tensor(patches.agent_mask[sl])
+            )
+        yield sl, n, torch.as_tensor(online[sl, :n]), kw
 
 
 @torch.no_grad()
@@ -153,21 +164,8 @@ def refine_set(
     """Refine every online map of a set (all slots, false positives included)."""
     out = online.copy()
     gen = torch.Generator().manual_seed(seed)
-    for sl in _batches(online_mask, batch_size):
-        em = torch.as_tensor(online_mask[sl])
-        n = _trim(em)
-        kw = dict(
-            element_mask=em[:, :n],
-            element_class=torch.as_tensor(classes[sl, :n]),
-            num_steps=num_steps,
-            start=start,
-            generator=gen,
-        )
-        if method.agents:
-            kw.update(
-                cond=torch.as_tensor(patches.agents[sl]), cond_mask=torch.as_tensor(patches.agent_mask[sl])
-            )
-        out[sl, :n] = model.refine(torch.as_tensor(online[sl, :n]), **kw).refined.numpy()
+    for sl, n, x, kw in _batch_inputs(method, patches, online, online_mask, classes, batch_size):
+        out[sl, :n] = model.refine(x, num_steps=num_steps, start=start, generator=gen, **kw).refined.numpy()
     return out
 
 
@@ -188,20 +186,7 @@ def sample_spread(
     mean = online.copy()
     spread = np.zeros(online.shape[:-1], np.float32)
     gen = torch.Generator().manual_seed(seed)
-    for sl in _batches(online_mask, batch_size):
-        em = torch.as_tensor(online_mask[sl])
-        n = _trim(em)
-        kw = dict(
-            element_mask=em[:, :n],
-            element_class=torch.as_tensor(classes[sl, :n]),
-            num_samples=num_samples,
-            num_steps=num_steps,
-            generator=gen,
-        )
-        if method.agents:
-            kw.update(
-                cond=torch.as_tensor(patches.agents[sl]), cond_mask=torch.as_tensor(patches.agent_mask[sl])
-            )
-        out = model.sample(torch.as_tensor(online[sl, :n]), **kw)
+    for sl, n, x, kw in _batch_inputs(method, patches, online, online_mask, classes, batch_size):
+        out = model.sample(x, num_samples=num_samples, num_steps=num_steps, generator=gen, **kw)
         mean[sl, :n], spread[sl, :n] = out.mean.numpy(), out.spread.numpy()
     return mean, spread
