@@ -20,41 +20,31 @@ DATA = Path(os.environ.get("MAPDIFFUSION_DATA", Path(__file__).resolve().parents
 
 
 def real_samples(root: Path, split: str, poses_per_scene: int, seed: int) -> list[dict]:
-    """Poses on moving tracks with a full history; their patches, histories and futures."""
-    from mapdiffusion.data import PatchConfig, PoseSampler, discover_scenes, patches_at, split_scenes
-    from mapdiffusion.geometry import to_local
+    """Poses on moving tracks with a full history (:mod:`mapdiffusion.data.prediction`)."""
+    from mapdiffusion.data import PatchConfig, PoseSampler, discover_scenes, split_scenes
+    from mapdiffusion.data.prediction import PredictionConfig, scene_samples
 
-    rng = np.random.default_rng(seed)
+    config = PredictionConfig(
+        history_steps=HIST,
+        future_steps=FUT,
+        step=STEP,
+        min_future=5,
+        patch=PatchConfig(num_points=NUM_POINTS),
+        sampler=PoseSampler(stride=5, min_speed=2.0, seed=seed),
+        max_per_scene=poses_per_scene,
+    )
     out = []
     for ref in split_scenes(discover_scenes(root), split, strict=False):
-        scene = ref.load()
-        tracks = scene.tracks
-        poses = [
-            p
-            for p in PoseSampler(stride=5, min_speed=2.0, seed=seed).poses(tracks)
-            if p.time_index >= HIST * STEP
-            and tracks.valid[p.track_index, p.time_index - HIST * STEP : p.time_index + 1 : STEP].all()
-        ]
-        if len(poses) > poses_per_scene:
-            poses = [poses[i] for i in np.sort(rng.choice(len(poses), poses_per_scene, replace=False))]
-        for pose, patch in zip(poses, patches_at(scene, poses, PatchConfig(num_points=NUM_POINTS))):
-            a, t = pose.track_index, pose.time_index
-            hist_t = t + STEP * np.arange(-HIST, 1)
-            fut_t = t + STEP * np.arange(1, FUT + 1)
-            inside = fut_t < tracks.num_steps
-            fut_t = np.minimum(fut_t, tracks.num_steps - 1)
-            fut_mask = inside & tracks.valid[a, fut_t]
-            if fut_mask.sum() < 5 or len(patch) == 0:
-                continue
-            history = to_local(tracks.position[a, hist_t], pose.origin, pose.heading)
-            future = to_local(tracks.position[a, fut_t], pose.origin, pose.heading)
+        s = scene_samples(ref.load(), config, seed=seed)
+        for i in range(0 if s is None else len(s)):
+            keep = s.gt_mask[i]
             out.append(
                 dict(
-                    points=patch.points,
-                    classes=patch.classes,
-                    history=history,
-                    future=future,
-                    future_mask=fut_mask,
+                    points=s.gt[i, keep],
+                    classes=s.classes[i, keep],
+                    history=s.history[i],
+                    future=s.future[i],
+                    future_mask=s.future_mask[i],
                     origin=np.zeros(2),
                     heading=0.0,
                 )

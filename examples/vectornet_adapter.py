@@ -7,6 +7,7 @@ called with flat map vectors ``[x_s, y_s, x_e, y_e, attributes..., polyline_id]`
 
     from mapdiffusion import DenoiserConfig, MapDiffusion
     from mapdiffusion.adapters.vectornet import PREDICTOR, VectorNetRefiner, diffusion_config
+from mapdiffusion.bench.predict_data import map_vectors
 
     diffusion = MapDiffusion(diffusion_config(num_attributes=4, denoiser=DenoiserConfig(kind="unet1d")))
     model = VectorNetRefiner(predictor, diffusion, schema=PREDICTOR)  # predictor used as is
@@ -36,12 +37,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from _prediction_samples import DATA, FUT, NUM_POINTS, load_samples  # examples/ is on sys.path
 from einops import rearrange, repeat
 
 from mapdiffusion import DenoiserConfig, MapDiffusion
 from mapdiffusion.adapters.vectornet import PREDICTOR, VectorNetRefiner, diffusion_config
+from mapdiffusion.bench.predict_data import map_vectors
 from mapdiffusion.evaluation.online_errors import OnlineErrorConfig, simulate_online_map
 from mapdiffusion.models.vectornet_predictor import (
     VectorNetPredictor,
@@ -89,25 +90,6 @@ def assemble(items: list[dict], seed: int) -> Samples:
         stack("origin"),
         stack("heading"),
     )
-
-
-def map_vectors(points: torch.Tensor, mask: torch.Tensor, classes: torch.Tensor):
-    """Flat VectorNet rows ``[x_s, y_s, x_e, y_e, class one-hot (4), polyline id]`` of valid elements."""
-    b_idx, n_idx = mask.nonzero(as_tuple=True)
-    pts = points[b_idx, n_idx]  # (L, P, 2)
-    v = pts.shape[1] - 1
-    onehot = F.one_hot(classes[b_idx, n_idx], NUM_CLASSES).float()
-    rows = torch.cat(
-        [
-            pts[:, :-1],
-            pts[:, 1:],
-            repeat(onehot, "l a -> l v a", v=v),
-            repeat(n_idx.float(), "l -> l v 1", v=v),
-        ],
-        dim=-1,
-    )
-    index = torch.arange(len(b_idx)).repeat_interleave(v)
-    return rearrange(rows, "l v d -> (l v) d"), index, b_idx
 
 
 def host_inputs(s: Samples, idx: np.ndarray, which: str = "online") -> tuple[dict, torch.Tensor]:

@@ -18,6 +18,12 @@ def _bench_map(args) -> None:
     map_bench.main(args)
 
 
+def _bench_predict(args) -> None:
+    from mapdiffusion.bench import predict_bench
+
+    predict_bench.main(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mapdiffusion", description="Truncated map diffusion for online HD maps."
@@ -37,6 +43,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (results.json, refined.png, patch cache)")
     p.add_argument("--quick", action="store_true", help="a small budget (about 3 minutes)")
     p.set_defaults(func=_bench_map)
+    p = sub.add_parser(
+        "bench-predict",
+        help="trajectory prediction on real tracks: ground-truth vs online vs online + map diffusion",
+    )
+    p.add_argument("--data", required=True, help="data root laid out like ../shared/data")
+    p.add_argument(
+        "--test-data", default=None, help="another root of the same layout, scored as split 'extra'"
+    )
+    p.add_argument("--out", required=True, help="output folder (results.json, prediction.png, sample cache)")
+    p.add_argument("--quick", action="store_true", help="a small budget (about 5 minutes)")
+    p.set_defaults(func=_bench_predict)
     return parser
 
 

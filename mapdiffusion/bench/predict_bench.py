@@ -1,0 +1,279 @@
+"""``mapdiffusion bench-predict``: does map diffusion make a predictor better on real tracks?
+
+1. Prediction samples (2 s history, 3 s future at 10 Hz, moving vehicles) from the benchmark's
+   train and test scenes, which are different places (:data:`~mapdiffusion.data.BENCHMARK_SPLIT`),
+   each with its ground-truth map patch and one simulated online map (severity 1, seeded).
+2. Every :class:`~mapdiffusion.bench.predict_methods.Variant` (QCNet-style and VectorNet
+   predictors fed the ground-truth map, the online map, or the online map refined by map
+   diffusion trained jointly) is trained on the train samples, once per seed.
+3. Each trained model predicts K = 6 modes for every test sample (and, with ``--test-data``, for
+   every sample of every scene of that folder, split ``"extra"``); minADE, minFDE, MR (2 m),
+   minAHE and minFHE go to ``results.json``, a table like the paper's Table I (mean ± std over
+   seeds, change against the online-map baseline, share of the online → ground-truth gap
+   recovered) and a figure of one test sample.
+
+Nothing is tuned on the test places: every setting is fixed before the run.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mapdiffusion.bench import predict_methods as pm
+from mapdiffusion.bench.predict_data import build_prediction_set
+from mapdiffusion.data import PatchConfig, PoseSampler, discover_scenes, split_scenes
+from mapdiffusion.data.prediction import PredictionConfig
+from mapdiffusion.evaluation.prediction_metrics import METRICS
+
+log = logging.getLogger(__name__)
+
+
+def _quick_variants() -> tuple[pm.Variant, ...]:
+    return (
+        pm.Variant("qcnet", "gt"),
+        pm.Variant("qcnet", "online"),
+        pm.Variant("qcnet", "online+diffusion", "pt2pl", "transformer"),
+        pm.Variant("vectornet", "gt"),
+        pm.Variant("vectornet", "online"),
+        pm.Variant("vectornet", "online+diffusion", "-", "transformer"),
+    )
+
+
+@dataclass(frozen=True)
+class PredictBenchConfig:
+    """Budget of a run; ``quick()`` fits in about 5 minutes, the default in about 60."""
+
+    seeds: tuple[int, ...] = (0, 1, 2)
+    steps: int = 250
+    batch_size: int = 16
+    lr: float = 3e-3
+    hidden_dim: int = 32
+    refiner_hidden_dim: int = 32
+    diffusion_weight: float = 10.0
+    pl2pl_radius: float = 15.0
+    stride: int = 5
+    num_points: int = 11
+    max_train_per_scene: int | None = None
+    max_test_per_scene: int | None = 120
+    variants: tuple[pm.Variant, ...] = field(default_factory=lambda: tuple(pm.default_variants()))
+
+    @classmethod
+    def quick(cls) -> PredictBenchConfig:
+        return cls(
+            seeds=(0,),
+            steps=60,
+            max_train_per_scene=60,
+            max_test_per_scene=40,
+            variants=_quick_variants(),
+        )
+
+    def settings(self) -> pm.TrainSettings:
+        return pm.TrainSettings(
+            steps=self.steps,
+            batch_size=self.batch_size,
+            lr=self.lr,
+            hidden_dim=self.hidden_dim,
+            refiner_hidden_dim=self.refiner_hidden_dim,
+            diffusion_weight=self.diffusion_weight,
+            pl2pl_radius=self.pl2pl_radius,
+        )
+
+
+def _progress():
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # progress bars are a nicety of the [bench] extra
+        return None
+    return tqdm
+
+
+def _prediction_config(cfg: PredictBenchConfig, max_per_scene: int | None) -> PredictionConfig:
+    return PredictionConfig(
+        patch=PatchConfig(num_points=cfg.num_points),
+        sampler=PoseSampler(stride=cfg.stride, min_speed=2.0),
+        max_per_scene=max_per_scene,
+    )
+
+
+def run(data: Path, out: Path, test_data: Path | None = None, cfg: PredictBenchConfig | None = None) -> dict:
+    cfg = cfg or PredictBenchConfig()
+    out.mkdir(parents=True, exist_ok=True)
+    cache = out / "cache"
+    started = time.perf_counter()
+    refs = discover_scenes(data)
+    log.info("train scenes:")
+    train = build_prediction_set(
+        split_scenes(refs, "train"), _prediction_config(cfg, cfg.max_train_per_scene), cache, seed=0
+    )
+    evals = {}
+    log.info("test scenes:")
+    evals["test"] = build_prediction_set(
+        split_scenes(refs, "test"), _prediction_config(cfg, cfg.max_test_per_scene), cache, seed=10_000
+    )
+    if test_data is not None:
+        log.info("extra scenes (%s):", test_data)
+        extra_refs = discover_scenes(test_data) if Path(test_data).is_dir() else []
+        if not extra_refs:
+            raise ValueError(
+                f"test_data {test_data}: no scenes found (expected the layout of ../shared/data)"
+            )
+        evals["extra"] = build_prediction_set(
+            extra_refs, _prediction_config(cfg, cfg.max_test_per_scene), cache, seed=20_000
+        )
+    settings = cfg.settings()
+    rows, timing, keep = [], [], {}
+    runs = [(v, s) for v in cfg.variants for s in cfg.seeds]
+    progress = _progress()
+    bar = progress(runs, desc="bench-predict") if progress else runs
+    for variant, seed in bar:
+        model = pm.build(variant, train, settings, seed)
+        info = pm.train(model, train, settings, seed, progress)
+        timing.append({"name": variant.name, "seed": seed, **info})
+        for split, pset in evals.items():
+            metrics = pm.evaluate(model, pset)
+            rows.append(
+                {
+                    "predictor": variant.predictor,
+                    "map": variant.map,
+                    "stage": variant.stage,
+                    "core": variant.core,
+                    "seed": seed,
+                    **{m: metrics[m] for m in METRICS},
+                    "split": split,
+                }
+            )
+        if seed == cfg.seeds[0] and variant.map == "online+diffusion" and variant.predictor == "vectornet":
+            keep.setdefault("figure", model)
+    if "figure" in keep:
+        _figure(out / "prediction.png", evals["test"], keep["figure"])
+    result = {
+        "config": {**asdict(cfg), "variants": [v.name for v in cfg.variants]},
+        "num_samples": {"train": len(train), **{k: len(v) for k, v in evals.items()}},
+        "online_error_m": {
+            k: float(np.linalg.norm(v.online - v.samples.gt, axis=-1)[v.online_mask].mean())
+            for k, v in {"train": train, **evals}.items()
+        },
+        "seconds": time.perf_counter() - started,
+        "timing": timing,
+        "rows": rows,
+    }
+    (out / "results.json").write_text(json.dumps(result, indent=1, default=float))
+    return result
+
+
+# ---------------------------------------------------------------------- report
+def _key(row: dict) -> tuple:
+    return (row["predictor"], row["map"], row["stage"], row["core"])
+
+
+def summarize(rows: list[dict], split: str) -> list[dict]:
+    """Mean and std over seeds of every configuration, with the change against the online map."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        if r["split"] == split:
+            groups.setdefault(_key(r), []).append(r)
+    out = []
+    for key, rs in groups.items():
+        entry = {"key": key, "seeds": len(rs)}
+        for m in METRICS:
+            values = np.array([r[m] for r in rs], float)
+            entry[m] = (float(values.mean()), float(values.std()))
+        out.append(entry)
+    by_key = {e["key"]: e for e in out}
+    for e in out:
+        predictor = e["key"][0]
+        online = by_key.get((predictor, "online", "-", "-"))
+        gt = by_key.get((predictor, "gt", "-", "-"))
+        if online is None or e["key"][1] != "online+diffusion":
+            continue
+        e["change"] = {m: 100 * (e[m][0] - online[m][0]) / online[m][0] for m in METRICS if online[m][0]}
+        if gt is not None:
+            e["gap"] = {
+                m: (online[m][0] - e[m][0]) / (online[m][0] - gt[m][0])
+                for m in METRICS
+                if abs(online[m][0] - gt[m][0]) > 1e-9
+            }
+    return out
+
+
+def format_table(rows: list[dict], split: str) -> str:
+    """The paper's Table I layout: one line per configuration, mean ± std over seeds."""
+    entries = summarize(rows, split)
+    head = f"{'predictor':10s} {'map':17s} {'stage':6s} {'core':11s}" + "".join(
+        f" {m + (' (deg)' if 'H' in m else ' (m)' if m != 'MR' else ''):>17s}" for m in METRICS
+    )
+    lines = [
+        f"[{split}] mean ± std over seeds; Δ% against the online map; gap = share of online→GT gap recovered",
+        head,
+    ]
+    for e in entries:
+        p, mp, st, core = e["key"]
+        cells = "".join(f" {e[m][0]:8.3f} ± {e[m][1]:6.3f}" for m in METRICS)
+        lines.append(f"{p:10s} {mp:17s} {st:6s} {core:11s}{cells}")
+        if "change" in e:
+            ch = "".join(f" {e['change'].get(m, float('nan')):+16.1f}%" for m in METRICS)
+            lines.append(f"{'':10s} {'  Δ% vs online':17s} {'':6s} {'':11s}{ch}")
+        if "gap" in e:
+            gap = "".join(f" {e['gap'].get(m, float('nan')):17.2f}" for m in METRICS)
+            lines.append(f"{'':10s} {'  gap recovered':17s} {'':6s} {'':11s}{gap}")
+    return "\n".join(lines)
+
+
+def _figure(path: Path, pset, model: pm.Trained) -> None:
+    """One test sample: ground-truth, online and refined maps, history, future and the K modes."""
+    import torch
+
+    from mapdiffusion._optional import require
+
+    plt = require("matplotlib.pyplot", "bench")
+    s = pset.samples
+    turn = np.abs(s.future_heading[:, -1]) * s.future_mask[:, -1]
+    i = int(np.argmax(turn))  # the sample that turns most: where the map matters
+    idx = np.array([i])
+    inputs, _ = model.inputs(pset, idx)
+    with torch.no_grad():
+        modes = model.predict(inputs).trajectories[0].numpy()
+        refined_rows = model.refiner.refine_vectors(
+            inputs["map_vectors"], inputs["map_polyline_index"], inputs["map_polyline_batch"]
+        ).numpy()
+    fig, ax = plt.subplots(figsize=(9, 5))
+    for n in np.flatnonzero(s.gt_mask[i]):
+        ax.plot(*s.gt[i, n].T, color="0.2", lw=1.5, label="ground-truth map" if n == 0 else None)
+    for k, n in enumerate(np.flatnonzero(pset.online_mask[i])):
+        ax.plot(
+            *pset.online[i, n].T, color="tab:red", lw=1, alpha=0.7, label="online map" if k == 0 else None
+        )
+    poly = inputs["map_polyline_index"].numpy()
+    for k, p in enumerate(np.unique(poly)):
+        r = refined_rows[poly == p]
+        pts = np.vstack([r[:, :2], r[-1:, 2:4]])
+        ax.plot(*pts.T, color="tab:blue", lw=1, alpha=0.8, label="refined map" if k == 0 else None)
+    ax.plot(*s.history[i].T, color="k", lw=2.5, label="history")
+    fut = s.future[i][s.future_mask[i]]
+    ax.plot(*fut.T, color="tab:green", lw=2.5, label="future")
+    for k, m in enumerate(modes):
+        ax.plot(*m.T, color="tab:orange", lw=1.2, ls="--", label="predicted modes" if k == 0 else None)
+    ax.set_aspect("equal")
+    ax.set_title(f"{s.scenes[i]}: {model.variant.name}")
+    ax.legend(loc="upper left", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(args) -> None:
+    cfg = PredictBenchConfig.quick() if args.quick else PredictBenchConfig()
+    result = run(Path(args.data), Path(args.out), Path(args.test_data) if args.test_data else None, cfg)
+    print(
+        f"samples: {result['num_samples']}, online-map error {result['online_error_m']}, {result['seconds']:.0f} s"
+    )
+    print(format_table(result["rows"], "test"))
+    if args.test_data:
+        print(format_table(result["rows"], "extra"))
+    print(f"wrote {Path(args.out) / 'results.json'} and {Path(args.out) / 'prediction.png'}")

@@ -1,0 +1,253 @@
+"""The configurations of the prediction benchmark: build, train jointly, predict.
+
+A :class:`Variant` is one row group of the table: a predictor (``"qcnet"`` or ``"vectornet"``),
+the map it is fed (``"gt"``, ``"online"`` or ``"online+diffusion"``), and for map diffusion the
+QCNet stage (``"pt2pl"``, ``"pl2pl"``, ``"cart"`` or ``"all"``; ``"-"`` for VectorNet, whose
+adapter refines the map vectors) and the denoiser core. pl2pl refines unordered sets of edge
+descriptors, which have no ordered axis to convolve along, so its refiner is always a
+Transformer (``"all"`` with the U-Net core uses the U-Net for cart and pt2pl).
+
+Joint training: every step minimises ``host loss + diffusion_weight · diffusion loss`` over the
+host's and the refiners' parameters, and the refined map reaches the host with its autograd graph
+(``host_gradient = 1``), so the host loss trains the refiners too — never detached.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from mapdiffusion.bench.predict_data import NUM_CLASSES, PredictionSet, qcnet_inputs, vectornet_inputs
+from mapdiffusion.evaluation.prediction_metrics import prediction_metrics
+
+log = logging.getLogger(__name__)
+
+PREDICTORS = ("qcnet", "vectornet")
+MAPS = ("gt", "online", "online+diffusion")
+QCNET_STAGES = ("pt2pl", "pl2pl", "cart", "all")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One configuration (see the module docstring)."""
+
+    predictor: str
+    map: str
+    stage: str = "-"
+    core: str = "-"
+
+    def __post_init__(self) -> None:
+        if self.predictor not in PREDICTORS:
+            raise ValueError(f"predictor must be one of {PREDICTORS}, got {self.predictor!r}")
+        if self.map not in MAPS:
+            raise ValueError(f"map must be one of {MAPS}, got {self.map!r}")
+        if self.map == "online+diffusion":
+            if self.core not in ("unet1d", "transformer"):
+                raise ValueError(
+                    f"core must be 'unet1d' or 'transformer' with map diffusion, got {self.core!r}"
+                )
+            if self.predictor == "qcnet" and self.stage not in QCNET_STAGES:
+                raise ValueError(f"stage must be one of {QCNET_STAGES} for qcnet, got {self.stage!r}")
+            if self.predictor == "qcnet" and self.stage == "pl2pl" and self.core != "transformer":
+                raise ValueError("pl2pl refines unordered sets: only the transformer core applies")
+
+    @property
+    def source(self) -> str:
+        """The map source the host is fed before any refinement."""
+        return "gt" if self.map == "gt" else "online"
+
+    @property
+    def name(self) -> str:
+        parts = [self.predictor, self.map]
+        if self.map == "online+diffusion":
+            parts += ([self.stage] if self.predictor == "qcnet" else []) + [self.core]
+        return ":".join(parts)
+
+
+def default_variants() -> list[Variant]:
+    """Every configuration of the benchmark, baselines first."""
+    out = []
+    for predictor in PREDICTORS:
+        out += [Variant(predictor, "gt"), Variant(predictor, "online")]
+        for core in ("unet1d", "transformer"):
+            if predictor == "vectornet":
+                out.append(Variant(predictor, "online+diffusion", "-", core))
+                continue
+            for stage in QCNET_STAGES:
+                if stage == "pl2pl" and core == "unet1d":
+                    continue
+                out.append(Variant(predictor, "online+diffusion", stage, core))
+    return out
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """How each variant is trained (the same for every variant of a predictor)."""
+
+    steps: int = 250
+    batch_size: int = 16
+    lr: float = 3e-3
+    hidden_dim: int = 32
+    refiner_hidden_dim: int = 32
+    diffusion_weight: float = 10.0
+    pl2pl_radius: float = 15.0
+
+
+class Trained(nn.Module):
+    """A trained variant: the host, its refiner wrapper (if any) and how to call them."""
+
+    def __init__(self, variant: Variant, host: nn.Module, refiner: nn.Module | None) -> None:
+        super().__init__()
+        self.variant = variant
+        self.host = host
+        self.refiner = refiner
+
+    def inputs(self, pset: PredictionSet, idx: np.ndarray) -> tuple[dict, torch.Tensor | None]:
+        if self.variant.predictor == "qcnet":
+            return qcnet_inputs(pset, idx, self.variant.source), None
+        return vectornet_inputs(pset, idx, self.variant.source)
+
+    def predict(self, inputs: dict):
+        if self.variant.predictor == "vectornet" and self.refiner is not None:
+            return self.refiner(**inputs)
+        return self.host(**inputs)  # a wrapped QCNet map encoder refines inside the host
+
+    def diffusion_loss(self, inputs: dict, gt_rows, generator) -> torch.Tensor:
+        if self.refiner is None:
+            return torch.zeros(())
+        if self.variant.predictor == "qcnet":
+            return self.refiner.diffusion_loss(inputs["map_data"], generator)
+        return self.refiner.diffusion_loss(**inputs, target_vectors=gt_rows)
+
+
+def build(variant: Variant, pset: PredictionSet, settings: TrainSettings, seed: int) -> Trained:
+    """A fresh host (and refiner) for ``variant``, seeded."""
+    from mapdiffusion import DenoiserConfig, MapDiffusion
+    from mapdiffusion.models.qcnet_predictor import QCNetPredictor, QCNetPredictorConfig
+    from mapdiffusion.models.vectornet_predictor import VectorNetPredictor, VectorNetPredictorConfig
+
+    torch.manual_seed(seed)
+    s = pset.samples
+    hist, fut = s.history.shape[1] - 1, s.future.shape[1]
+    refiner_kw = dict(hidden_dim=settings.refiner_hidden_dim, depth=1, num_heads=4)
+    if variant.predictor == "qcnet":
+        from mapdiffusion.adapters.qcnet import STAGES, default_diffusion, wrap_map_encoder
+
+        host = QCNetPredictor(
+            QCNetPredictorConfig(
+                history_steps=hist,
+                future_steps=fut,
+                hidden_dim=settings.hidden_dim,
+                pl2pl_radius=settings.pl2pl_radius,
+            )
+        )
+        refiner = None
+        if variant.map == "online+diffusion":
+            stages = STAGES if variant.stage == "all" else (variant.stage,)
+            models = {
+                st: default_diffusion(
+                    st,
+                    2,
+                    core="transformer" if st == "pl2pl" else variant.core,
+                    **({"distance_scale": host.config.pl2pl_radius / 2} if st == "pl2pl" else {}),
+                    **refiner_kw,
+                )
+                for st in stages
+            }
+            refiner = wrap_map_encoder(host.map_encoder, models, stages=stages, host_gradient=1.0)
+        return Trained(variant, host, refiner)
+
+    from mapdiffusion.adapters.vectornet import PREDICTOR, VectorNetRefiner, diffusion_config
+
+    host = VectorNetPredictor(
+        VectorNetPredictorConfig(
+            map_vector_dim=4 + NUM_CLASSES + 1,
+            agent_vector_dim=6,
+            future_steps=fut,
+            num_modes=6,
+            hidden_dim=settings.hidden_dim,
+        )
+    )
+    refiner = None
+    if variant.map == "online+diffusion":
+        diffusion = MapDiffusion(
+            diffusion_config(NUM_CLASSES, denoiser=DenoiserConfig(kind=variant.core, **refiner_kw))
+        )
+        refiner = VectorNetRefiner(host, diffusion, schema=PREDICTOR)
+    return Trained(variant, host, refiner)
+
+
+def train(
+    model: Trained,
+    pset: PredictionSet,
+    settings: TrainSettings,
+    seed: int,
+    progress: Callable | None = None,
+) -> dict:
+    """Joint training (see the module docstring); returns a short log."""
+    from mapdiffusion.models.vectornet_predictor import trajectory_loss
+
+    params = list(model.parameters())
+    opt = torch.optim.AdamW(params, lr=settings.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt, max_lr=settings.lr, total_steps=settings.steps, pct_start=0.05
+    )
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    s = pset.samples
+    model.train()
+    start = time.perf_counter()
+    host_hist, diff_hist = [], []
+    steps = range(settings.steps)
+    bar = progress(steps, desc=f"train {model.variant.name}", leave=False) if progress else steps
+    for _ in bar:
+        idx = rng.choice(len(pset), settings.batch_size, replace=False)
+        inputs, gt_rows = model.inputs(pset, idx)
+        fut = torch.as_tensor(s.future[idx])
+        fmask = torch.as_tensor(s.future_mask[idx])
+        host = trajectory_loss(model.predict(inputs), fut, fmask).total
+        diff = model.diffusion_loss(inputs, gt_rows, gen)
+        loss = host + settings.diffusion_weight * diff
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 5.0)
+        opt.step()
+        sched.step()
+        host_hist.append(float(host.detach()))
+        diff_hist.append(float(diff.detach()))
+    model.eval()
+    out = {
+        "seconds": time.perf_counter() - start,
+        "host_loss": float(np.mean(host_hist[-50:])),
+        "diffusion_loss": float(np.mean(diff_hist[-50:])),
+    }
+    log.info("trained %s in %.0f s: %s", model.variant.name, out["seconds"], out)
+    return out
+
+
+@torch.no_grad()
+def predict(model: Trained, pset: PredictionSet, batch_size: int = 64) -> np.ndarray:
+    """``(S, K, F, 2)`` predicted modes of every sample (agent frame, m)."""
+    out = []
+    for s in range(0, len(pset), batch_size):
+        idx = np.arange(s, min(s + batch_size, len(pset)))
+        inputs, _ = model.inputs(pset, idx)
+        out.append(model.predict(inputs).trajectories.numpy())
+    return np.concatenate(out)
+
+
+def evaluate(model: Trained, pset: PredictionSet) -> dict[str, float]:
+    """The metrics of :func:`~mapdiffusion.evaluation.prediction_metrics.prediction_metrics`."""
+    s = pset.samples
+    return prediction_metrics(
+        torch.as_tensor(predict(model, pset)),
+        torch.as_tensor(s.future),
+        torch.as_tensor(s.future_mask),
+        torch.as_tensor(s.future_heading),
+    )

@@ -1,0 +1,178 @@
+"""The prediction benchmark: its configurations, joint training, report and an end-to-end run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from mapdiffusion.bench import predict_bench as pb
+from mapdiffusion.bench import predict_methods as pm
+from mapdiffusion.bench.predict_data import PredictionSet, map_vectors, qcnet_inputs, vectornet_inputs
+from mapdiffusion.data.prediction import PredictionSamples
+
+ROW_KEYS = {
+    "predictor",
+    "map",
+    "stage",
+    "core",
+    "seed",
+    "minADE",
+    "minFDE",
+    "MR",
+    "minAHE",
+    "minFHE",
+    "split",
+}
+
+
+def _toy_set(num=6, n=3, p=5, hist=4, fut=6, seed=0) -> PredictionSet:
+    """Straight lanes along x with an agent driving along y = 0; online maps shifted by 0.5 m."""
+    rng = np.random.default_rng(seed)
+    xs = np.linspace(-10, 20, p)
+    gt = np.stack([np.stack([xs, np.full(p, y)], -1) for y in (-2.0, 0.0, 2.0)][:n]).astype(np.float32)
+    gt = np.broadcast_to(gt, (num, n, p, 2)).copy()
+    speed = rng.uniform(3, 8, size=(num, 1))
+    t_h = np.arange(-hist, 1) * 0.1
+    t_f = np.arange(1, fut + 1) * 0.1
+    samples = PredictionSamples(
+        gt=gt,
+        gt_mask=np.ones((num, n), bool),
+        classes=np.tile(np.array([0, 3, 1])[:n], (num, 1)),
+        history=np.stack([speed * t_h, 0 * t_h + np.zeros((num, 1))], -1).astype(np.float32),
+        history_heading=np.zeros((num, hist + 1), np.float32),
+        history_mask=np.ones((num, hist + 1), bool),
+        future=np.stack([speed * t_f, 0 * t_f + np.zeros((num, 1))], -1).astype(np.float32),
+        future_heading=np.zeros((num, fut), np.float32),
+        future_mask=np.ones((num, fut), bool),
+        scenes=np.array(["toy"] * num),
+    )
+    online_mask = np.ones((num, n), bool)
+    online_mask[0, -1] = False  # a dropped element
+    return PredictionSet(samples, gt + np.float32(0.5), online_mask)
+
+
+def test_default_variants_cover_every_stage_and_core_once():
+    names = [v.name for v in pm.default_variants()]
+    assert len(names) == len(set(names)) == 13
+    assert "qcnet:online+diffusion:pl2pl:transformer" in names
+    assert "qcnet:online+diffusion:pl2pl:unet1d" not in names  # no ordered axis in pl2pl sets
+    for stage in pm.QCNET_STAGES:
+        assert any(n.startswith(f"qcnet:online+diffusion:{stage}:") for n in names)
+    assert {"vectornet:online+diffusion:unet1d", "vectornet:online+diffusion:transformer"} <= set(names)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(predictor="hivt", map="gt"), "predictor"),
+        (dict(predictor="qcnet", map="hd"), "map"),
+        (dict(predictor="qcnet", map="online+diffusion", stage="pt2pl", core="mlp"), "core"),
+        (dict(predictor="qcnet", map="online+diffusion", stage="a2m", core="unet1d"), "stage"),
+        (dict(predictor="qcnet", map="online+diffusion", stage="pl2pl", core="unet1d"), "unordered"),
+    ],
+)
+def test_bad_variants_raise(kw, match):
+    with pytest.raises(ValueError, match=match):
+        pm.Variant(**kw)
+
+
+def test_host_inputs_keep_the_online_elements_and_pair_them_with_their_ground_truth():
+    pset = _toy_set()
+    inputs, gt_rows = vectornet_inputs(pset, np.array([0, 1]), "online")
+    # sample 0 lost one element: 2 + 3 polylines of 4 vectors each
+    assert inputs["map_polyline_batch"].tolist() == [0, 0, 1, 1, 1]
+    assert inputs["map_vectors"].shape == (20, 9) and gt_rows.shape == (20, 9)
+    torch.testing.assert_close(inputs["map_vectors"][:, :4] - gt_rows[:, :4], torch.full((20, 4), 0.5))
+    torch.testing.assert_close(inputs["map_vectors"][:, 4:], gt_rows[:, 4:])  # classes and ids
+    gt_inputs, _ = vectornet_inputs(pset, np.array([0]), "gt")
+    assert gt_inputs["map_polyline_batch"].tolist() == [0, 0, 0]
+    q = qcnet_inputs(pset, np.array([0, 1]), "online")
+    pt = q["map_data"]["map_point"]
+    torch.testing.assert_close(pt["position"] - pt["gt_position"], torch.full_like(pt["position"], 0.5))
+    assert q["map_data"]["map_polygon"].num_nodes == 5
+    rows, index, batch = map_vectors(
+        torch.zeros(1, 2, 3, 2), torch.tensor([[True, False]]), torch.zeros(1, 2)
+    )
+    assert rows.shape == (2, 9) and index.tolist() == [0, 0] and batch.tolist() == [0]
+
+
+@pytest.mark.parametrize(
+    "variant",
+    [
+        pm.Variant("qcnet", "online+diffusion", "pt2pl", "unet1d"),
+        pm.Variant("qcnet", "online+diffusion", "pl2pl", "transformer"),
+        pm.Variant("qcnet", "online+diffusion", "cart", "transformer"),
+        pm.Variant("vectornet", "online+diffusion", "-", "unet1d"),
+    ],
+)
+def test_the_host_loss_trains_the_refiner_it_is_not_detached(variant):
+    pset = _toy_set()
+    settings = pm.TrainSettings(
+        steps=1, batch_size=4, hidden_dim=16, refiner_hidden_dim=16, diffusion_weight=0.0
+    )
+    model = pm.build(variant, pset, settings, seed=0)
+    before = {n: p.detach().clone() for n, p in model.refiner.named_parameters()}
+    pm.train(model, pset, settings, seed=0)
+    moved = [n for n, p in model.refiner.named_parameters() if not torch.equal(before[n], p.detach())]
+    assert moved, "the host loss alone (diffusion weight 0) must update the refiner"
+
+
+def test_a_fresh_refiner_leaves_the_host_prediction_unchanged():
+    pset = _toy_set()
+    settings = pm.TrainSettings(hidden_dim=16, refiner_hidden_dim=16)
+    plain = pm.build(pm.Variant("qcnet", "online"), pset, settings, seed=3).eval()
+    wrapped = pm.build(
+        pm.Variant("qcnet", "online+diffusion", "all", "transformer"), pset, settings, seed=3
+    ).eval()
+    np.testing.assert_array_equal(pm.predict(plain, pset), pm.predict(wrapped, pset))
+
+
+def test_summary_reports_change_and_gap_recovered():
+    def row(map_, minfde, seed, stage="-", core="-"):
+        base = dict(predictor="qcnet", map=map_, stage=stage, core=core, seed=seed, split="test")
+        return {**base, "minADE": 1.0, "minFDE": minfde, "MR": 0.5, "minAHE": 10.0, "minFHE": 5.0}
+
+    rows = [row("gt", 2.0, 0), row("gt", 2.0, 1), row("online", 3.0, 0), row("online", 3.0, 1)]
+    rows += [
+        row("online+diffusion", 2.4, 0, "pt2pl", "unet1d"),
+        row("online+diffusion", 2.6, 1, "pt2pl", "unet1d"),
+    ]
+    entries = {e["key"][1]: e for e in pb.summarize(rows, "test")}
+    diff = entries["online+diffusion"]
+    assert diff["minFDE"] == pytest.approx((2.5, 0.1))
+    assert diff["change"]["minFDE"] == pytest.approx(100 * (2.5 - 3.0) / 3.0)
+    assert diff["gap"]["minFDE"] == pytest.approx(0.5)
+    assert "minADE" not in diff["gap"]  # no gap to recover
+    table = pb.format_table(rows, "test")
+    assert "gap recovered" in table and "-16.7%" in table
+
+
+def test_end_to_end_on_real_data(shared_data, tmp_path):
+    variants = (
+        pm.Variant("qcnet", "online"),
+        pm.Variant("qcnet", "online+diffusion", "cart", "transformer"),
+        pm.Variant("vectornet", "online+diffusion", "-", "unet1d"),
+    )
+    cfg = pb.PredictBenchConfig(
+        seeds=(0,), steps=2, hidden_dim=16, max_train_per_scene=4, max_test_per_scene=4, variants=variants
+    )
+    extra = tmp_path / "extra"  # another root of the same layout: two of the nuScenes scenes
+    (extra / "nuscenes_mini").mkdir(parents=True)
+    for name in ("sd_nuscenes_v1.0-mini_scene-0061.pkl", "sd_nuscenes_v1.0-mini_scene-0757.pkl"):
+        (extra / "nuscenes_mini" / name).symlink_to(shared_data / "nuscenes_mini" / name)
+    result = pb.run(shared_data, tmp_path / "out", test_data=extra, cfg=cfg)
+    tmp_path = tmp_path / "out"
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["rows"] == json.loads(json.dumps(result["rows"]))
+    assert {r["split"] for r in saved["rows"]} == {"test", "extra"}
+    assert len(saved["rows"]) == 2 * len(variants)
+    for r in saved["rows"]:
+        assert set(r) == ROW_KEYS
+        assert all(np.isfinite(r[m]) for m in ("minADE", "minFDE", "MR", "minAHE", "minFHE"))
+    assert (tmp_path / "prediction.png").stat().st_size > 10_000
+    assert result["num_samples"]["test"] <= 4 * 4
+    with pytest.raises(ValueError, match="no scenes"):
+        pb.run(shared_data, tmp_path, test_data=tmp_path / "empty", cfg=cfg)
