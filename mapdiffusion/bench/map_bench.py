@@ -52,17 +52,18 @@ METHODS = (
 class BenchConfig:
     """Budget of a run; ``quick()`` fits in about 3 minutes, the default in about 15."""
 
-    train_steps: int = 1500
-    ablation_steps: int = 1500
+    train_steps: int = 600
+    ablation_steps: int = 600
     num_draws: int = 3
-    max_test_patches_per_scene: int = 50
+    max_test_patches_per_scene: int = 25
     max_train_patches_per_scene: int | None = None
     hidden_dim: int = 64
-    depth: int = 2
+    depth: int = 1
     batch_size: int = 16
     lr: float = 1e-3
     num_samples: int = 8
     tune_patches: int = 48
+    deterministic_fraction: float = 0.0
     seed: int = 0
 
     @classmethod
@@ -101,8 +102,14 @@ def _conditions():
     return [(s, "all") for s in SEVERITIES] + [(1.0, c) for c in COMPONENTS]
 
 
-def _learned_settings(method: mm.LearnedMethod, t_trunc: int):
-    if method.regression:
+def _learned_settings(method: mm.LearnedMethod, t_trunc: int, component: str):
+    """Refine settings scored under one condition.
+
+    The whole grid (deterministic and noised starts at 1, 2 and t_trunc steps) on the severity
+    sweep with all components; the default setting (deterministic, 1 step) for each component
+    alone, where the question is only whether the refiner does harm. The ablation has one setting.
+    """
+    if method.regression or component != "all":
         return [("deterministic", 1)]
     steps = sorted({1, 2, t_trunc})
     return [(start, k) for start in ("deterministic", "noised") for k in steps]
@@ -119,18 +126,22 @@ def evaluate(
         sim = simulate(patches, severity, component, seed=seed + 101 * ci)
         base = dict(split=split, severity=severity, component=component)
         args = (patches.gt, patches.mask, sim.joint, sim.online_mask, sim.classes, patches.classes)
-        rows.append({**base, "method": "identity", "start": None, "steps": None, **score(sim.online, *args)})
+        with_ap = (severity, component) in AP_CONDITIONS
+
+        def scored(pred, default_setting=True, args=args, with_ap=with_ap):
+            return score(pred, *args, with_ap=with_ap and default_setting)
+
+        rows.append({**base, "method": "identity", "start": None, "steps": None, **scored(sim.online)})
         for name, value in baselines.items():
             smoothed = apply_baseline(name, sim.online, sim.online_mask, value)
-            rows.append({**base, "method": name, "start": None, "steps": None, **score(smoothed, *args)})
+            rows.append({**base, "method": name, "start": None, "steps": None, **scored(smoothed)})
         for method, model in models.items():
-            for start, k in _learned_settings(method, t_trunc):
+            for start, k in _learned_settings(method, t_trunc, component):
                 refined = mm.refine_set(
                     model, method, patches, sim.online, sim.online_mask, sim.classes, start, k, seed=seed
                 )
-                rows.append(
-                    {**base, "method": method.name, "start": start, "steps": k, **score(refined, *args)}
-                )
+                row = scored(refined, (start, k) == ("deterministic", 1))
+                rows.append({**base, "method": method.name, "start": start, "steps": k, **row})
         if (severity, component) == (1.0, "all"):
             n = patches.gt.shape[1]
             for method, model in models.items():
@@ -200,7 +211,17 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
     for method in METHODS:
         model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth)
         mm.train_model(
-            model, method, train, online, joint, cfg.train_steps, cfg.batch_size, cfg.lr, cfg.seed, progress
+            model,
+            method,
+            train,
+            online,
+            joint,
+            cfg.train_steps,
+            cfg.batch_size,
+            cfg.lr,
+            cfg.seed,
+            progress,
+            deterministic_fraction=cfg.deterministic_fraction,
         )
         models[method] = model
     # the ablation: the best core on a validation draw of the *training* patches, as a plain regressor

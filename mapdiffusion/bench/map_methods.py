@@ -73,8 +73,13 @@ def train_model(
     lr: float = 1e-3,
     seed: int = 0,
     progress: Callable | None = None,
+    deterministic_fraction: float = 0.0,
 ) -> list[float]:
-    """Train on draw-major online maps (``online[i]`` belongs to patch ``i % len(patches)``)."""
+    """Train on draw-major online maps (``online[i]`` belongs to patch ``i % len(patches)``).
+
+    ``deterministic_fraction`` goes to :meth:`~mapdiffusion.MapDiffusion.loss` (ignored by the
+    regression ablation, which always trains the deterministic start).
+    """
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     b = len(patches)
@@ -106,7 +111,14 @@ def train_model(
         kw = dict(element_mask=em[:, :n], element_class=cls_all[p, :n])
         if method.agents:
             kw.update(cond=agents, cond_mask=amask_all[p])
-        loss = model.loss(on, gt, generator=gen, noise=not method.regression, **kw)
+        loss = model.loss(
+            on,
+            gt,
+            generator=gen,
+            noise=not method.regression,
+            deterministic_fraction=0.0 if method.regression else deterministic_fraction,
+            **kw,
+        )
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
