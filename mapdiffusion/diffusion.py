@@ -133,6 +133,7 @@ class MapDiffusion(nn.Module):
         element_class: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
         noise: bool = True,
+        deterministic_fraction: float = 0.0,
     ) -> torch.Tensor:
         """Diffusion loss of eq. 7: noise the *online* map at ``t ~ U[1, t_trunc]``, regress ``target``.
 
@@ -145,9 +146,19 @@ class MapDiffusion(nn.Module):
         online map itself at ``t = t_trunc`` — exactly what a deterministic one-step :meth:`refine`
         gives it — the ablation that tells what the diffusion training adds.
 
+        ``deterministic_fraction`` of the scenes (each drawn independently) are instead given that
+        deterministic start, the online map un-noised at ``t_trunc``, so that the state
+        ``refine(start="deterministic")`` begins from is one the network was trained on; the rest are
+        noised as in eq. 7. ``0`` is the paper's objective, ``1`` the same as ``noise=False``.
+
         Returns:
             A scalar tensor (0 with a gradient path when no point is valid).
+
+        Raises:
+            ValueError: ``deterministic_fraction`` outside ``[0, 1]`` (and the input checks).
         """
+        if not 0.0 <= float(deterministic_fraction) <= 1.0:
+            raise ValueError(f"deterministic_fraction must lie in [0, 1], got {deterministic_fraction!r}")
         x, element_mask, point_mask = self._prepare("online", online, element_mask, point_mask)
         z_online = self.codec.encode(x)
         if target is None:
@@ -165,6 +176,11 @@ class MapDiffusion(nn.Module):
         if noise:
             t = self.truncation.training_timesteps(b, generator=generator, device=x.device)
             eps = torch.randn(z_online.shape, generator=generator, dtype=x.dtype).to(x.device)
+            if deterministic_fraction > 0:
+                u = torch.rand(b, generator=generator, dtype=torch.float64).to(x.device)
+                start = u < deterministic_fraction
+                t = torch.where(start, torch.full_like(t, self.truncation.t_trunc), t)
+                eps = eps * (~start).to(eps.dtype).view(b, *([1] * (eps.dim() - 1)))
             x_scaled = z_online + self.schedule.sigma(t, like=z_online) * eps
         else:
             t = torch.full((b,), self.truncation.t_trunc, dtype=torch.long, device=x.device)

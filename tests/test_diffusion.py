@@ -174,3 +174,35 @@ def test_regression_ablation_feeds_the_online_map_at_t_trunc():
     assert t.tolist() == [model.truncation.t_trunc] * 2
     ab = model.schedule.alpha_bar(t, like=online)
     torch.testing.assert_close(sample, ab.sqrt() * model.codec.encode(online))
+
+
+def test_deterministic_fraction_trains_the_deterministic_start_state():
+    model = _model()
+    online, target = _map(b=64), _map(b=64, seed=1)
+    seen = []
+    hook = model.denoiser.register_forward_pre_hook(lambda mod, args: seen.append(args), with_kwargs=False)
+    model.loss(online, target, generator=torch.Generator().manual_seed(0), deterministic_fraction=0.5)
+    hook.remove()
+    sample, t = seen[0][0], seen[0][1]
+    ab = model.schedule.alpha_bar(t, like=online)
+    z = model.codec.encode(online)
+    start = t == model.truncation.t_trunc
+    clean = (sample - ab.sqrt() * z).flatten(1).abs().amax(1) < 1e-6
+    # the scenes given the un-noised online map are at t_trunc, and about half of them
+    assert clean.any() and (~clean).any()
+    assert bool((start | ~clean).all())
+    assert 16 < int(clean.sum()) < 48
+
+
+def test_deterministic_fraction_limits_match_the_paper_and_the_ablation():
+    model = _model()
+    online, target = _map(), _map(seed=1)
+
+    def loss(**kw):
+        return model.loss(online, target, generator=torch.Generator().manual_seed(3), **kw)
+
+    torch.testing.assert_close(loss(deterministic_fraction=0.0), loss(), rtol=0, atol=0)
+    torch.testing.assert_close(loss(deterministic_fraction=1.0), loss(noise=False), rtol=0, atol=0)
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="deterministic_fraction"):
+            loss(deterministic_fraction=bad)
