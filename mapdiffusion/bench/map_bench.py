@@ -63,7 +63,9 @@ class BenchConfig:
     lr: float = 1e-3
     num_samples: int = 8
     tune_patches: int = 48
-    deterministic_fraction: float = 0.0
+    # share of training scenes given the deterministic-start state (MapDiffusion.loss); chosen on
+    # validation L2 (training patches, fresh errors), never on the test split
+    deterministic_fraction: float = 0.5
     seed: int = 0
 
     @classmethod

@@ -47,16 +47,10 @@ def _quick_variants() -> tuple[pm.Variant, ...]:
 
 @dataclass(frozen=True)
 class PredictBenchConfig:
-    """Budget of a run; ``quick()`` fits in about 5 minutes, the default in about 60."""
+    """Budget of a run on 2 cores: ``quick()`` about 1 minute, the default about 43 (limit: 5 and 60)."""
 
     seeds: tuple[int, ...] = (0, 1, 2)
-    steps: int = 250
-    batch_size: int = 16
-    lr: float = 3e-3
-    hidden_dim: int = 32
-    refiner_hidden_dim: int = 32
-    diffusion_weight: float = 10.0
-    pl2pl_radius: float = 15.0
+    train: pm.TrainSettings = field(default_factory=pm.TrainSettings)
     stride: int = 5
     num_points: int = 11
     max_train_per_scene: int | None = None
@@ -67,21 +61,10 @@ class PredictBenchConfig:
     def quick(cls) -> PredictBenchConfig:
         return cls(
             seeds=(0,),
-            steps=60,
-            max_train_per_scene=60,
+            train=pm.TrainSettings(steps=150),
+            max_train_per_scene=100,
             max_test_per_scene=40,
             variants=_quick_variants(),
-        )
-
-    def settings(self) -> pm.TrainSettings:
-        return pm.TrainSettings(
-            steps=self.steps,
-            batch_size=self.batch_size,
-            lr=self.lr,
-            hidden_dim=self.hidden_dim,
-            refiner_hidden_dim=self.refiner_hidden_dim,
-            diffusion_weight=self.diffusion_weight,
-            pl2pl_radius=self.pl2pl_radius,
         )
 
 
@@ -93,7 +76,8 @@ def _progress():
     return tqdm
 
 
-def _prediction_config(cfg: PredictBenchConfig, max_per_scene: int | None) -> PredictionConfig:
+def prediction_config(cfg: PredictBenchConfig, max_per_scene: int | None) -> PredictionConfig:
+    """The samples a run takes: agent-centred, P = ``cfg.num_points``, poses every ``cfg.stride`` steps."""
     return PredictionConfig(
         patch=PatchConfig(num_points=cfg.num_points),
         sampler=PoseSampler(stride=cfg.stride, min_speed=2.0),
@@ -109,12 +93,12 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: PredictBenchC
     refs = discover_scenes(data)
     log.info("train scenes:")
     train = build_prediction_set(
-        split_scenes(refs, "train"), _prediction_config(cfg, cfg.max_train_per_scene), cache, seed=0
+        split_scenes(refs, "train"), prediction_config(cfg, cfg.max_train_per_scene), cache, seed=0
     )
     evals = {}
     log.info("test scenes:")
     evals["test"] = build_prediction_set(
-        split_scenes(refs, "test"), _prediction_config(cfg, cfg.max_test_per_scene), cache, seed=10_000
+        split_scenes(refs, "test"), prediction_config(cfg, cfg.max_test_per_scene), cache, seed=10_000
     )
     if test_data is not None:
         log.info("extra scenes (%s):", test_data)
@@ -124,9 +108,9 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: PredictBenchC
                 f"test_data {test_data}: no scenes found (expected the layout of ../shared/data)"
             )
         evals["extra"] = build_prediction_set(
-            extra_refs, _prediction_config(cfg, cfg.max_test_per_scene), cache, seed=20_000
+            extra_refs, prediction_config(cfg, cfg.max_test_per_scene), cache, seed=20_000
         )
-    settings = cfg.settings()
+    settings = cfg.train
     rows, timing, keep = [], [], {}
     runs = [(v, s) for v in cfg.variants for s in cfg.seeds]
     progress = _progress()
@@ -148,7 +132,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: PredictBenchC
                     "split": split,
                 }
             )
-        if seed == cfg.seeds[0] and variant.map == "online+diffusion" and variant.predictor == "vectornet":
+        if seed == cfg.seeds[0] and _shows_refined_points(variant):
             keep.setdefault("figure", model)
     if "figure" in keep:
         _figure(out / "prediction.png", evals["test"], keep["figure"])
@@ -193,11 +177,11 @@ def summarize(rows: list[dict], split: str) -> list[dict]:
         if online is None or e["key"][1] != "online+diffusion":
             continue
         e["change"] = {m: 100 * (e[m][0] - online[m][0]) / online[m][0] for m in METRICS if online[m][0]}
-        if gt is not None:
+        if gt is not None:  # only where the ground-truth map is better: otherwise there is no gap
             e["gap"] = {
                 m: (online[m][0] - e[m][0]) / (online[m][0] - gt[m][0])
                 for m in METRICS
-                if abs(online[m][0] - gt[m][0]) > 1e-9
+                if online[m][0] - gt[m][0] > 1e-9
             }
     return out
 
@@ -220,9 +204,30 @@ def format_table(rows: list[dict], split: str) -> str:
             ch = "".join(f" {e['change'].get(m, float('nan')):+16.1f}%" for m in METRICS)
             lines.append(f"{'':10s} {'  Δ% vs online':17s} {'':6s} {'':11s}{ch}")
         if "gap" in e:
-            gap = "".join(f" {e['gap'].get(m, float('nan')):17.2f}" for m in METRICS)
+            gap = "".join(f" {e['gap'][m]:17.2f}" if m in e["gap"] else f" {'—':>17s}" for m in METRICS)
             lines.append(f"{'':10s} {'  gap recovered':17s} {'':6s} {'':11s}{gap}")
     return "\n".join(lines)
+
+
+def _shows_refined_points(variant: pm.Variant) -> bool:
+    """Variants whose refinement is a map in metres (QCNet's cart stage, VectorNet's vectors)."""
+    if variant.map != "online+diffusion":
+        return False
+    return variant.predictor == "vectornet" or variant.stage in ("cart", "all")
+
+
+def _refined_polylines(model: pm.Trained, inputs: dict) -> list[np.ndarray]:
+    """The refined map of a one-sample batch as polylines (m)."""
+    if model.variant.predictor == "vectornet":
+        rows = model.refiner.refine_vectors(
+            inputs["map_vectors"], inputs["map_polyline_index"], inputs["map_polyline_batch"]
+        ).numpy()
+        poly = inputs["map_polyline_index"].numpy()
+        return [np.vstack([rows[poly == p, :2], rows[poly == p][-1:, 2:4]]) for p in np.unique(poly)]
+    data = inputs["map_data"]
+    refined = model.refiner.stage_rows(data, "cart").refined[:, :2].numpy()
+    point, polygon = data["map_point", "to", "map_polygon"]["edge_index"].numpy()
+    return [refined[np.sort(point[polygon == p])] for p in np.unique(polygon)]
 
 
 def _figure(path: Path, pset, model: pm.Trained) -> None:
@@ -235,28 +240,21 @@ def _figure(path: Path, pset, model: pm.Trained) -> None:
     s = pset.samples
     turn = np.abs(s.future_heading[:, -1]) * s.future_mask[:, -1]
     i = int(np.argmax(turn))  # the sample that turns most: where the map matters
-    idx = np.array([i])
-    inputs, _ = model.inputs(pset, idx)
+    inputs, _ = model.inputs(pset, np.array([i]))
     with torch.no_grad():
         modes = model.predict(inputs).trajectories[0].numpy()
-        refined_rows = model.refiner.refine_vectors(
-            inputs["map_vectors"], inputs["map_polyline_index"], inputs["map_polyline_batch"]
-        ).numpy()
+        refined = _refined_polylines(model, inputs)
     fig, ax = plt.subplots(figsize=(9, 5))
-    for n in np.flatnonzero(s.gt_mask[i]):
-        ax.plot(*s.gt[i, n].T, color="0.2", lw=1.5, label="ground-truth map" if n == 0 else None)
+    for k, n in enumerate(np.flatnonzero(s.gt_mask[i])):
+        ax.plot(*s.gt[i, n].T, color="0.2", lw=1.5, label="ground-truth map" if k == 0 else None)
     for k, n in enumerate(np.flatnonzero(pset.online_mask[i])):
         ax.plot(
             *pset.online[i, n].T, color="tab:red", lw=1, alpha=0.7, label="online map" if k == 0 else None
         )
-    poly = inputs["map_polyline_index"].numpy()
-    for k, p in enumerate(np.unique(poly)):
-        r = refined_rows[poly == p]
-        pts = np.vstack([r[:, :2], r[-1:, 2:4]])
+    for k, pts in enumerate(refined):
         ax.plot(*pts.T, color="tab:blue", lw=1, alpha=0.8, label="refined map" if k == 0 else None)
     ax.plot(*s.history[i].T, color="k", lw=2.5, label="history")
-    fut = s.future[i][s.future_mask[i]]
-    ax.plot(*fut.T, color="tab:green", lw=2.5, label="future")
+    ax.plot(*s.future[i][s.future_mask[i]].T, color="tab:green", lw=2.5, label="future")
     for k, m in enumerate(modes):
         ax.plot(*m.T, color="tab:orange", lw=1.2, ls="--", label="predicted modes" if k == 0 else None)
     ax.set_aspect("equal")

@@ -157,7 +157,11 @@ def test_end_to_end_on_real_data(shared_data, tmp_path):
         pm.Variant("vectornet", "online+diffusion", "-", "unet1d"),
     )
     cfg = pb.PredictBenchConfig(
-        seeds=(0,), steps=2, hidden_dim=16, max_train_per_scene=4, max_test_per_scene=4, variants=variants
+        seeds=(0,),
+        train=pm.TrainSettings(steps=2, hidden_dim=16),
+        max_train_per_scene=4,
+        max_test_per_scene=4,
+        variants=variants,
     )
     extra = tmp_path / "extra"  # another root of the same layout: two of the nuScenes scenes
     (extra / "nuscenes_mini").mkdir(parents=True)
