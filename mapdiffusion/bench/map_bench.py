@@ -50,7 +50,7 @@ METHODS = (
 
 @dataclass(frozen=True)
 class BenchConfig:
-    """Budget of a run; ``quick()`` fits in about 3 minutes, the default in about 15."""
+    """Budget of a run on 2 cores: ``quick()`` under 2 minutes, the default about 10 (limit: 3 and 15)."""
 
     train_steps: int = 600
     ablation_steps: int = 600
