@@ -9,6 +9,7 @@ the benchmark split of a data root laid out like ``../shared/data``; synthetic o
 
 from __future__ import annotations
 
+import argparse
 import os
 from pathlib import Path
 
@@ -97,3 +98,27 @@ def load_samples(root: Path, seed: int) -> tuple[list[dict], list[dict], str]:
         return train, test, f"real tracks and maps from {root}"
     except (FileNotFoundError, ImportError, ValueError) as error:
         return synthetic_samples(512, seed), synthetic_samples(128, seed + 1), f"synthetic roads ({error})"
+
+
+def parse_args(description: str, batch: int) -> argparse.Namespace:
+    """The command line both adapter examples take."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--batch", type=int, default=batch)
+    parser.add_argument(
+        "--diffusion-weight",
+        type=float,
+        default=100.0,
+        help="weight of the diffusion loss (latent units are small) against the host loss",
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--data", type=Path, default=DATA, help="data root ($MAPDIFFUSION_DATA or ../shared/data)"
+    )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads; these tensors are small, and one thread does not fight over shared cores",
+    )
+    return parser.parse_args()

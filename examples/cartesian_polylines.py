@@ -28,13 +28,11 @@ where the online map is worst and best, and the host's minADE/minFDE.
 
 from __future__ import annotations
 
-import argparse
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
-from _prediction_samples import DATA, FUT, HIST, NUM_POINTS, load_samples  # examples/ is on sys.path
+from _prediction_samples import FUT, HIST, NUM_POINTS, load_samples, parse_args  # examples/ is on sys.path
 from einops import rearrange
 from torch import nn
 
@@ -118,26 +116,7 @@ def point_error(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> tor
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=150)
-    parser.add_argument("--batch", type=int, default=8)
-    parser.add_argument(
-        "--diffusion-weight",
-        type=float,
-        default=100.0,
-        help="weight of the diffusion loss (latent units are small) against the host loss",
-    )
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument(
-        "--data", type=Path, default=DATA, help="data root ($MAPDIFFUSION_DATA or ../shared/data)"
-    )
-    parser.add_argument(
-        "--threads",
-        type=int,
-        default=1,
-        help="torch threads; these tensors are small, and one thread does not fight over shared cores",
-    )
-    args = parser.parse_args()
+    args = parse_args(__doc__.splitlines()[0], batch=8)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     start = time.perf_counter()

@@ -30,14 +30,12 @@ vectors, and the host's minADE/minFDE fed the refined, the raw online and the gr
 
 from __future__ import annotations
 
-import argparse
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
-from _prediction_samples import DATA, FUT, NUM_POINTS, load_samples  # examples/ is on sys.path
+from _prediction_samples import FUT, NUM_POINTS, load_samples, parse_args  # examples/ is on sys.path
 from einops import rearrange, repeat
 
 from mapdiffusion import DenoiserConfig, MapDiffusion
@@ -131,26 +129,7 @@ def endpoint_error(rows: torch.Tensor, gt_rows: torch.Tensor) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=150)
-    parser.add_argument("--batch", type=int, default=16)
-    parser.add_argument(
-        "--diffusion-weight",
-        type=float,
-        default=100.0,
-        help="weight of the diffusion loss (latent units are small) against the host loss",
-    )
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument(
-        "--data", type=Path, default=DATA, help="data root ($MAPDIFFUSION_DATA or ../shared/data)"
-    )
-    parser.add_argument(
-        "--threads",
-        type=int,
-        default=1,
-        help="torch threads; these tensors are small, and one thread does not fight over shared cores",
-    )
-    args = parser.parse_args()
+    args = parse_args(__doc__.splitlines()[0], batch=16)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     start = time.perf_counter()
