@@ -109,15 +109,24 @@ def test_host_inputs_keep_the_online_elements_and_pair_them_with_their_ground_tr
     ],
 )
 def test_the_host_loss_trains_the_refiner_it_is_not_detached(variant):
+    from mapdiffusion.models.vectornet_predictor import trajectory_loss
+
     pset = _toy_set()
-    settings = pm.TrainSettings(
-        steps=1, batch_size=4, hidden_dim=16, refiner_hidden_dim=16, diffusion_weight=0.0
-    )
+    settings = pm.TrainSettings(steps=1, batch_size=4, hidden_dim=16, refiner_hidden_dim=16)
     model = pm.build(variant, pset, settings, seed=0)
-    before = {n: p.detach().clone() for n, p in model.refiner.named_parameters()}
-    pm.train(model, pset, settings, seed=0)
-    moved = [n for n, p in model.refiner.named_parameters() if not torch.equal(before[n], p.detach())]
-    assert moved, "the host loss alone (diffusion weight 0) must update the refiner"
+    for p in model.refiner.parameters():  # give the zero-initialised output layers values
+        p.data.add_(0.01 * torch.randn_like(p))
+    idx = np.arange(4)
+    inputs, _ = model.inputs(pset, idx)
+    host = trajectory_loss(
+        model.predict(inputs),
+        torch.as_tensor(pset.samples.future[idx]),
+        torch.as_tensor(pset.samples.future_mask[idx]),
+    )
+    host.total.backward()  # the host loss alone, no diffusion loss
+    own = {id(p) for p in model.host.parameters()}
+    grads = [p.grad for p in model.refiner.parameters() if id(p) not in own]
+    assert grads and any(g is not None and g.abs().sum() > 0 for g in grads)
 
 
 def test_a_fresh_refiner_leaves_the_host_prediction_unchanged():
