@@ -7,7 +7,7 @@ called with flat map vectors ``[x_s, y_s, x_e, y_e, attributes..., polyline_id]`
 
     from mapdiffusion import DenoiserConfig, MapDiffusion
     from mapdiffusion.adapters.vectornet import PREDICTOR, VectorNetRefiner, diffusion_config
-from mapdiffusion.bench.predict_data import map_vectors
+from mapdiffusion.bench.predict_data import history_inputs, map_vectors
 
     diffusion = MapDiffusion(diffusion_config(num_attributes=4, denoiser=DenoiserConfig(kind="unet1d")))
     model = VectorNetRefiner(predictor, diffusion, schema=PREDICTOR)  # predictor used as is
@@ -36,11 +36,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from _prediction_samples import FUT, NUM_POINTS, load_samples, parse_args  # examples/ is on sys.path
-from einops import rearrange, repeat
 
 from mapdiffusion import DenoiserConfig, MapDiffusion
 from mapdiffusion.adapters.vectornet import PREDICTOR, VectorNetRefiner, diffusion_config
-from mapdiffusion.bench.predict_data import map_vectors
+from mapdiffusion.bench.predict_data import history_inputs, map_vectors
 from mapdiffusion.evaluation.online_errors import OnlineErrorConfig, simulate_online_map
 from mapdiffusion.models.vectornet_predictor import (
     VectorNetPredictor,
@@ -103,19 +102,11 @@ def host_inputs(s: Samples, idx: np.ndarray, which: str = "online") -> tuple[dic
     mask, classes = take(s.mask), take(s.classes)
     rows, index, batch = map_vectors(take(s.online if which == "online" else s.gt), mask, classes)
     gt_rows, _, _ = map_vectors(take(s.gt), mask, classes)
-    hist = torch.as_tensor(s.history[idx])
-    k = hist.shape[1] - 1
-    step = repeat(torch.arange(1, k + 1) / k, "k -> b k 1", b=len(idx))
-    ids = repeat(torch.arange(len(idx)).float(), "b -> b k 1", k=k)
-    agents = rearrange(torch.cat([hist[:, :-1], hist[:, 1:], step, ids], -1), "b k d -> (b k) d")
     inputs = dict(
         map_vectors=rows,
         map_polyline_index=index,
         map_polyline_batch=batch,
-        agent_vectors=agents,
-        agent_polyline_index=torch.arange(len(idx)).repeat_interleave(k),
-        agent_polyline_batch=torch.arange(len(idx)),
-        target_polyline=torch.arange(len(idx)),
+        **history_inputs(torch.as_tensor(s.history[idx])),
         origin=torch.as_tensor(s.origin[idx]),
         heading=torch.as_tensor(s.heading[idx]),
     )

@@ -111,7 +111,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: PredictBenchC
             extra_refs, prediction_config(cfg, cfg.max_test_per_scene), cache, seed=20_000
         )
     settings = cfg.train
-    rows, timing, keep = [], [], {}
+    rows, timing, shown = [], [], None
     runs = [(v, s) for v in cfg.variants for s in cfg.seeds]
     progress = _progress()
     bar = progress(runs, desc="bench-predict") if progress else runs
@@ -132,10 +132,10 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: PredictBenchC
                     "split": split,
                 }
             )
-        if seed == cfg.seeds[0] and _shows_refined_points(variant):
-            keep.setdefault("figure", model)
-    if "figure" in keep:
-        _figure(out / "prediction.png", evals["test"], keep["figure"])
+        if shown is None and seed == cfg.seeds[0] and _shows_refined_points(variant):
+            shown = model  # the first such variant draws the figure
+    if shown is not None:
+        _figure(out / "prediction.png", evals["test"], shown)
     result = {
         "config": {**asdict(cfg), "variants": [v.name for v in cfg.variants]},
         "num_samples": {"train": len(train), **{k: len(v) for k, v in evals.items()}},

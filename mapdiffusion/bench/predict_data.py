@@ -182,20 +182,34 @@ def vectornet_inputs(pset: PredictionSet, idx: np.ndarray, source: str) -> tuple
     classes = torch.as_tensor(s.classes[idx])
     rows, index, batch = map_vectors(torch.as_tensor(points[idx]), mask_t, classes)
     gt_rows, _, _ = map_vectors(torch.as_tensor(s.gt[idx]), mask_t, classes)
-    hist = torch.as_tensor(s.history[idx])
-    b, k = len(idx), hist.shape[1] - 1
-    step = repeat(torch.arange(1, k + 1, dtype=hist.dtype) / k, "k -> b k 1", b=b)
-    ids = repeat(torch.arange(b, dtype=hist.dtype), "b -> b k 1", k=k)
-    agents = rearrange(torch.cat([hist[:, :-1], hist[:, 1:], step, ids], -1), "b k d -> (b k) d")
+    b = len(idx)
     inputs = dict(
         map_vectors=rows,
         map_polyline_index=index,
         map_polyline_batch=batch,
-        agent_vectors=agents,
-        agent_polyline_index=torch.arange(b).repeat_interleave(k),
-        agent_polyline_batch=torch.arange(b),
-        target_polyline=torch.arange(b),
+        **history_inputs(torch.as_tensor(s.history[idx])),
         origin=torch.zeros(b, 2),
         heading=torch.zeros(b),
     )
     return inputs, gt_rows
+
+
+def history_inputs(history: torch.Tensor) -> dict:
+    """The agent keywords of a VectorNetPredictor call: one history polyline per scene, the target.
+
+    Rows are ``[x_s, y_s, x_e, y_e, step / H, agent id]`` for the ``H`` segments of each history.
+
+    Shapes:
+        history ``(B, H + 1, 2)`` m. Returns agent_vectors ``(B·H, 6)``, agent_polyline_index
+        ``(B·H,)``, agent_polyline_batch and target_polyline ``(B,)``.
+    """
+    b, k = history.shape[0], history.shape[1] - 1
+    step = repeat(torch.arange(1, k + 1, dtype=history.dtype) / k, "k -> b k 1", b=b)
+    ids = repeat(torch.arange(b, dtype=history.dtype), "b -> b k 1", k=k)
+    rows = torch.cat([history[:, :-1], history[:, 1:], step, ids], -1)
+    return dict(
+        agent_vectors=rearrange(rows, "b k d -> (b k) d"),
+        agent_polyline_index=torch.arange(b).repeat_interleave(k),
+        agent_polyline_batch=torch.arange(b),
+        target_polyline=torch.arange(b),
+    )
