@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from mapdiffusion import samplers
-from mapdiffusion._validation import check_finite, check_same, check_tensor, resolve_masks
+from mapdiffusion._validation import check_finite, check_mask, check_same, check_tensor, resolve_masks
 from mapdiffusion.config import MapDiffusionConfig
 from mapdiffusion.denoisers import build_denoiser
 from mapdiffusion.schedules import NoiseSchedule, Prediction, Truncation, from_x0
@@ -101,6 +101,33 @@ class MapDiffusion(nn.Module):
         filled = x.masked_fill(~point_mask[..., None], 0.0)
         return filled, element_mask, point_mask
 
+    def _context(self, context_polylines, context_mask, batch: int):
+        """Context polylines in the latent (encoded like the map), or ``(None, None)``."""
+        if context_polylines is None:
+            if context_mask is not None:
+                raise ValueError("context_mask was given without context_polylines")
+            return None, None
+        d = self.codec.input_dim
+        check_tensor("context_polylines", context_polylines, 4, f"(B={batch}, M, S, D={d})")
+        if context_polylines.shape[0] != batch or context_polylines.shape[-1] != d:
+            raise ValueError(
+                f"context_polylines must have shape (B={batch}, M, S, D={d}) for the {self.codec.name} "
+                f"codec, got {tuple(context_polylines.shape)}"
+            )
+        if context_mask is None:
+            context_mask = torch.ones(
+                context_polylines.shape[:3], dtype=torch.bool, device=context_polylines.device
+            )
+        check_mask(
+            "context_mask",
+            context_mask,
+            tuple(context_polylines.shape[:3]),
+            "(B, M, S)",
+            context_polylines.device,
+        )
+        check_finite("context_polylines", context_polylines, context_mask)
+        return self.codec.encode(context_polylines.masked_fill(~context_mask[..., None], 0.0)), context_mask
+
     def noise_scale(self, t: int | None = None) -> float:
         """``σ_t = sqrt((1 - ᾱ_t)/ᾱ_t)`` in latent units at ``t`` (default ``t_trunc``).
 
@@ -110,11 +137,24 @@ class MapDiffusion(nn.Module):
         t = self.truncation.t_trunc if t is None else t
         return float(self.schedule.sigma(torch.tensor([t]))[0])
 
-    def _x0_hat(self, x_scaled, t, element_mask, point_mask, cond, cond_mask, element_class):
+    def _x0_hat(
+        self,
+        x_scaled,
+        t,
+        element_mask,
+        point_mask,
+        cond,
+        cond_mask,
+        element_class,
+        context=None,
+        context_mask=None,
+    ):
         """Predicted clean latent from the scaled state: ``x̂_0 = x̃_t + c·raw`` (exact identity at raw = 0)."""
         ab = self.schedule.alpha_bar(t, like=x_scaled)
         x_t = ab.sqrt() * x_scaled
-        raw = self.denoiser(x_t, t, element_mask, point_mask, cond, cond_mask, element_class)
+        raw = self.denoiser(
+            x_t, t, element_mask, point_mask, cond, cond_mask, element_class, context, context_mask
+        )
         if self.prediction is Prediction.X0:
             return x_scaled + raw
         if self.prediction is Prediction.EPSILON:
@@ -134,6 +174,8 @@ class MapDiffusion(nn.Module):
         generator: torch.Generator | None = None,
         noise: bool = True,
         deterministic_fraction: float = 0.0,
+        context_polylines: torch.Tensor | None = None,
+        context_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Diffusion loss of eq. 7: noise the *online* map at ``t ~ U[1, t_trunc]``, regress ``target``.
 
@@ -150,6 +192,10 @@ class MapDiffusion(nn.Module):
         deterministic start, the online map un-noised at ``t_trunc``, so that the state
         ``refine(start="deterministic")`` begins from is one the network was trained on; the rest are
         noised as in eq. 7. ``0`` is the paper's objective, ``1`` the same as ``noise=False``.
+
+        ``context_polylines`` (physical units, like ``online``; for instance the tracks of the agents
+        observed in the scene) are read, never noised or refined, by a denoiser built with
+        ``DenoiserConfig(context_polylines=True)``.
 
         Returns:
             A scalar tensor (0 with a gradient path when no point is valid).
@@ -185,7 +231,8 @@ class MapDiffusion(nn.Module):
         else:
             t = torch.full((b,), self.truncation.t_trunc, dtype=torch.long, device=x.device)
             x_scaled = z_online
-        x0_hat = self._x0_hat(x_scaled, t, element_mask, point_mask, cond, cond_mask, element_class)
+        ctx = self._context(context_polylines, context_mask, b)
+        x0_hat = self._x0_hat(x_scaled, t, element_mask, point_mask, cond, cond_mask, element_class, *ctx)
         ab = self.schedule.alpha_bar(t, like=z_online)
         x_t = ab.sqrt() * x_scaled
         pred = from_x0(x0_hat, x_t, ab, self.prediction)
@@ -218,6 +265,8 @@ class MapDiffusion(nn.Module):
         sampler: str = "ddim",
         eta: float = 0.0,
         generator: torch.Generator | None = None,
+        context_polylines: torch.Tensor | None = None,
+        context_mask: torch.Tensor | None = None,
     ) -> RefineOutput:
         """Refine an online map by truncated reverse diffusion from ``t_trunc`` to 0.
 
@@ -228,6 +277,8 @@ class MapDiffusion(nn.Module):
                 ``t_trunc``; ``"noised"`` adds the noise of ``t_trunc`` to it first.
             sampler: ``"ddim"`` (``eta`` sets its stochasticity) or ``"ddpm"``.
             generator: random source for the noised start and stochastic samplers.
+            context_polylines: ``(B, M, S, D_in)`` polylines the denoiser reads but never moves
+                (see :meth:`loss`), with their ``(B, M, S)`` ``context_mask``.
         """
         x, element_mask, point_mask = self._prepare("online", online, element_mask, point_mask)
         if start not in ("deterministic", "noised"):
@@ -239,7 +290,8 @@ class MapDiffusion(nn.Module):
         if start == "noised":
             eps = torch.randn(z.shape, generator=generator, dtype=z.dtype).to(z.device)
             x_start = z + self.noise_scale() * eps
-        masks = (element_mask, point_mask, cond, cond_mask, element_class)
+        ctx = self._context(context_polylines, context_mask, x.shape[0])
+        masks = (element_mask, point_mask, cond, cond_mask, element_class, *ctx)
         out = self._sample_latent(x_start, num_steps, sampler, eta, generator, masks)
         refined = self.codec.apply_refinement(x, z, out.sample)
         refined = torch.where(point_mask[..., None], refined, online)
@@ -258,6 +310,8 @@ class MapDiffusion(nn.Module):
         sampler: str = "ddim",
         eta: float = 0.0,
         generator: torch.Generator | None = None,
+        context_polylines: torch.Tensor | None = None,
+        context_mask: torch.Tensor | None = None,
     ) -> SampleOutput:
         """K hypotheses from K independent noised starts, and their per-point spread."""
         if not isinstance(num_samples, int) or num_samples < 1:
@@ -268,7 +322,8 @@ class MapDiffusion(nn.Module):
         xk = rep(x)
         z = self.codec.encode(xk)
         eps = torch.randn(z.shape, generator=generator, dtype=z.dtype).to(z.device)
-        masks = (rep(element_mask), rep(point_mask), rep(cond), rep(cond_mask), rep(element_class))
+        ctx = self._context(context_polylines, context_mask, b)
+        masks = tuple(rep(a) for a in (element_mask, point_mask, cond, cond_mask, element_class, *ctx))
         if x.shape[1] == 0:
             grid = self.truncation.inference_timesteps(num_steps)
             empty = online.new_zeros(online.shape[:3])

@@ -206,3 +206,26 @@ def test_deterministic_fraction_limits_match_the_paper_and_the_ablation():
     for bad in (-0.1, 1.5):
         with pytest.raises(ValueError, match="deterministic_fraction"):
             loss(deterministic_fraction=bad)
+
+
+def test_context_polylines_reach_the_denoiser_in_loss_refine_and_sample():
+    torch.manual_seed(0)
+    den = DenoiserConfig(kind="unet1d", hidden_dim=16, depth=1, neighbours=3, context_polylines=True)
+    model = MapDiffusion(MapDiffusionConfig(codec=cartesian((30.0, 30.0)), denoiser=den, t_trunc=5))
+    with torch.no_grad():  # the zero-initialised output layer would block every gradient
+        for p in model.parameters():
+            if p.abs().max() == 0:
+                p.normal_(0, 0.05)
+    online, gt = torch.randn(2, 3, 8, 2), torch.randn(2, 3, 8, 2)
+    tracks = torch.randn(2, 4, 6, 2) * 5
+    model.loss(online, gt, context_polylines=tracks).backward()
+    assert model.denoiser.neighbours.context_emb.grad.abs().sum() > 0
+    a = model.refine(online, context_polylines=tracks).refined
+    b = model.refine(online, context_polylines=tracks + 3.0).refined
+    assert a.shape == online.shape and not torch.allclose(a, b)
+    s = model.sample(
+        online, num_samples=2, context_polylines=tracks, generator=torch.Generator().manual_seed(0)
+    )
+    assert s.samples.shape == (2, *online.shape)
+    with pytest.raises(ValueError, match=r"context_polylines must have shape \(B=2, M, S, D=2\)"):
+        model.refine(online, context_polylines=tracks[:1])

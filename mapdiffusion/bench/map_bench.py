@@ -21,7 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -251,7 +251,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         {m.name: round(v, 4) for m, v in val_l2.items()},
         best.name,
     )
-    ablation = mm.LearnedMethod(f"{best.name}:regression", best.core, agents=best.agents, regression=True)
+    ablation = replace(best, name=f"{best.name}:regression", regression=True)
     model = mm.build_model(ablation, t_trunc, cfg.hidden_dim, cfg.depth)
     mm.train_model(
         model, ablation, train, online, joint, cfg.ablation_steps, cfg.batch_size, cfg.lr, cfg.seed, progress

@@ -86,6 +86,17 @@ def agent_tokens(tracks, origin, heading, time_index: int, crop: PatchConfig, ma
     return tokens, mask
 
 
+def agent_polylines(tokens, mask):
+    """The agent tokens' histories as polylines in metres (numpy or torch, as given).
+
+    Shapes:
+        tokens ``(..., M, AGENT_DIM)``, mask ``(..., M)`` → points ``(..., M, HISTORY_STEPS, 2)``
+        and their validity ``(..., M, HISTORY_STEPS)``.
+    """
+    hist = tokens[..., :-1].reshape(*tokens.shape[:-1], HISTORY_STEPS, 3)
+    return hist[..., :2] * AGENT_SCALE, (hist[..., 2] > 0.5) & mask[..., None]
+
+
 def build_patch_set(
     refs: list[SceneRef],
     cache_dir: str | Path,

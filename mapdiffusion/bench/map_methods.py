@@ -11,12 +11,14 @@ import numpy as np
 import torch
 
 from mapdiffusion import DenoiserConfig, MapDiffusion, MapDiffusionConfig, cartesian
-from mapdiffusion.bench.map_data import AGENT_DIM, HISTORY_STEPS, PatchSet
+from mapdiffusion.bench.map_data import AGENT_DIM, HISTORY_STEPS, PatchSet, agent_polylines
 
 log = logging.getLogger(__name__)
 
 CODEC_SCALE = (30.0, 30.0)
 """Isotropic latent scale (m): the metrics weigh x and y errors alike, so the loss does too."""
+NEIGHBOUR_SCALE = 3.0 / CODEC_SCALE[0]
+"""3 m (about a lane width) maps to 1 in the neighbour descriptor."""
 
 
 @dataclass(frozen=True)
@@ -28,12 +30,16 @@ class LearnedMethod:
         core: ``"unet1d"`` or ``"transformer"``.
         agents: condition on agent-history tokens.
         regression: train as a plain one-shot regressor (no diffusion noise), the ablation.
+        neighbours: ``DenoiserConfig.neighbours`` (0: the core reads no neighbour geometry).
+        tracks: the neighbour layer also reads the agent histories as context polylines.
     """
 
     name: str
     core: str
     agents: bool = False
     regression: bool = False
+    neighbours: int = 0
+    tracks: bool = False
 
 
 def build_model(method: LearnedMethod, t_trunc: int, hidden_dim: int, depth: int) -> MapDiffusion:
@@ -47,6 +53,9 @@ def build_model(method: LearnedMethod, t_trunc: int, hidden_dim: int, depth: int
             cond_dim=AGENT_DIM if method.agents else 0,
             num_classes=4,
             channel_mult=(1, 2),
+            neighbours=method.neighbours,
+            neighbour_scale=NEIGHBOUR_SCALE,
+            context_polylines=method.tracks,
         ),
         t_trunc=t_trunc,
     )
@@ -111,6 +120,8 @@ def train_model(
         kw = dict(element_mask=em[:, :n], element_class=cls_all[p, :n])
         if method.agents:
             kw.update(cond=agents, cond_mask=amask_all[p])
+        if method.tracks:
+            kw.update(zip(("context_polylines", "context_mask"), agent_polylines(agents, amask_all[p])))
         loss = model.loss(
             on,
             gt,
@@ -157,6 +168,11 @@ def _batch_inputs(method, patches, online, online_mask, classes, size: int):
             kw.update(
                 cond=torch.as_tensor(patches.agents[sl]), cond_mask=torch.as_tensor(patches.agent_mask[sl])
             )
+        if method.tracks:
+            tracks = agent_polylines(
+                torch.as_tensor(patches.agents[sl]), torch.as_tensor(patches.agent_mask[sl])
+            )
+            kw.update(zip(("context_polylines", "context_mask"), tracks))
         yield sl, n, torch.as_tensor(online[sl, :n]), kw
 
 

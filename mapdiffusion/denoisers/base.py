@@ -7,7 +7,8 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-from mapdiffusion._validation import check_condition, check_finite, check_tensor, resolve_masks
+from mapdiffusion._validation import check_condition, check_finite, check_mask, check_tensor, resolve_masks
+from mapdiffusion.denoisers.neighbours import NeighbourGeometry
 
 
 @dataclass(frozen=True)
@@ -25,6 +26,13 @@ class DenoiserConfig:
         num_classes: number of element classes embedded (0: no class input).
         channel_mult: U-Net width multipliers per level; ``len`` is the number of levels.
         dropout: dropout rate inside the blocks.
+        neighbours: ``k`` of the neighbour-geometry layer
+            (:class:`~mapdiffusion.denoisers.neighbours.NeighbourGeometry`): every point reads its
+            ``k`` nearest points on other elements in its own frame. 0 builds no such layer. It
+            takes the first two latent dims as positions (a Cartesian latent).
+        neighbour_scale: the length (latent units) that maps to 1 in the neighbour descriptor.
+        context_polylines: the neighbour layer also reads context polylines given to ``forward``
+            (e.g. the tracks of the agents observed in the scene, encoded like the map).
     """
 
     kind: str = "transformer"
@@ -36,6 +44,9 @@ class DenoiserConfig:
     num_classes: int = 0
     channel_mult: tuple[int, ...] = field(default=(1, 2))
     dropout: float = 0.0
+    neighbours: int = 0
+    neighbour_scale: float = 0.1
+    context_polylines: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "channel_mult", tuple(int(c) for c in self.channel_mult))
@@ -46,6 +57,16 @@ class DenoiserConfig:
                 continue
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.neighbours < 0:
+            raise ValueError(f"neighbours must be >= 0, got {self.neighbours}")
+        if not self.neighbour_scale > 0:
+            raise ValueError(f"neighbour_scale must be > 0, got {self.neighbour_scale}")
+        if self.context_polylines and not self.neighbours:
+            raise ValueError("context_polylines needs neighbours >= 1 (the layer that reads them)")
+        if self.neighbours and self.latent_dim is not None and self.latent_dim < 2:
+            raise ValueError(
+                f"neighbours needs latent_dim >= 2 (positions), got latent_dim={self.latent_dim}"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -60,7 +81,8 @@ class Denoiser(nn.Module):
     Shapes:
         sample ``(B, N, P, D)``, timestep ``(B,)`` int, element_mask ``(B, N)`` bool, point_mask
         ``(B, N, P)`` bool, cond ``(B, M, C)``, cond_mask ``(B, M)`` bool, element_class ``(B, N)``
-        int → ``(B, N, P, D)``. Invalid points of the output are zero.
+        int, context_polylines ``(B, M, S, D)``, context_mask ``(B, M, S)`` → ``(B, N, P, D)``.
+        Invalid points of the output are zero.
     """
 
     def __init__(self, config: DenoiserConfig) -> None:
@@ -68,6 +90,14 @@ class Denoiser(nn.Module):
         if config.latent_dim is None:
             raise ValueError("DenoiserConfig.latent_dim must be set to build a denoiser on its own")
         self.config = config
+
+    def _neighbour_layer(self, dim: int) -> NeighbourGeometry | None:
+        c = self.config
+        if not c.neighbours:
+            return None
+        return NeighbourGeometry(
+            dim, c.num_heads, c.neighbours, c.neighbour_scale, c.num_classes, context=c.context_polylines
+        )
 
     def forward(
         self,
@@ -78,6 +108,8 @@ class Denoiser(nn.Module):
         cond: torch.Tensor | None = None,
         cond_mask: torch.Tensor | None = None,
         element_class: torch.Tensor | None = None,
+        context_polylines: torch.Tensor | None = None,
+        context_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
         d = self.config.latent_dim
         check_tensor("sample", sample, 4, f"(B, N, P, D={d})")
@@ -106,14 +138,40 @@ class Denoiser(nn.Module):
                 raise ValueError(f"element_class values must lie in [0, {self.config.num_classes})")
             element_class = element_class.clamp(0, self.config.num_classes - 1)
         check_finite("sample", sample, point_mask)
+        context_polylines, context_mask = self._check_context(context_polylines, context_mask, sample)
         weight = next(self.parameters())
         if sample.dtype != weight.dtype:
             raise TypeError(f"sample has dtype {sample.dtype} but the denoiser's weights are {weight.dtype}")
         if n == 0:  # nothing to denoise, but keep a (zero) path to the weights so backward() works
             return sample.clone() + 0.0 * sum(p.reshape(-1)[0] for p in self.parameters())
         x = sample.masked_fill(~point_mask[..., None], 0.0)
-        out = self._forward(x, timestep, element_mask, point_mask, cond, cond_mask, element_class)
+        context = None if context_polylines is None else (context_polylines, context_mask)
+        out = self._forward(x, timestep, element_mask, point_mask, cond, cond_mask, element_class, context)
         return out.masked_fill(~point_mask[..., None], 0.0)
+
+    def _check_context(self, context, context_mask, sample):
+        if context is None:
+            if context_mask is not None:
+                raise ValueError("context_mask was given without context_polylines")
+            return None, None
+        if not self.config.context_polylines:
+            raise ValueError(
+                "context_polylines was given but this denoiser was built with context_polylines=False"
+            )
+        d = self.config.latent_dim
+        b = sample.shape[0]
+        check_tensor("context_polylines", context, 4, f"(B={b}, M, S, D={d})")
+        if context.shape[0] != b or context.shape[-1] != d:
+            raise ValueError(
+                f"context_polylines must have shape (B={b}, M, S, D={d}), got {tuple(context.shape)}"
+            )
+        if context_mask is None:
+            context_mask = torch.ones(context.shape[:3], dtype=torch.bool, device=context.device)
+        check_mask("context_mask", context_mask, tuple(context.shape[:3]), "(B, M, S)", context.device)
+        check_finite("context_polylines", context, context_mask)
+        if context.dtype != sample.dtype:
+            raise TypeError(f"context_polylines is {context.dtype} but sample is {sample.dtype}")
+        return context.masked_fill(~context_mask[..., None], 0.0)[..., :2], context_mask
 
     def _forward(
         self,
@@ -124,5 +182,6 @@ class Denoiser(nn.Module):
         cond: torch.Tensor | None,
         cond_mask: torch.Tensor | None,
         element_class: torch.Tensor | None,
+        context: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         raise NotImplementedError

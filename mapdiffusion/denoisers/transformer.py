@@ -66,7 +66,8 @@ class TransformerDenoiser(Denoiser):
     """Factorised map Transformer (DiT-style conditioning on the step, adaLN-Zero).
 
     Point tokens get a sinusoidal encoding of their index along the element (the only ordered
-    axis) and, when configured, an embedding of the element class. Every gate and the output layer
+    axis) and, when configured, an embedding of the element class and the geometry of their
+    nearest points on other elements (``DenoiserConfig.neighbours``). Every gate and the output layer
     start at zero, so a freshly built refiner returns its input exactly.
     """
 
@@ -76,6 +77,7 @@ class TransformerDenoiser(Denoiser):
         self.inp = nn.Linear(config.latent_dim, h)
         self.time = TimestepEmbedder(h)
         self.class_emb = nn.Embedding(config.num_classes, h) if config.num_classes else None
+        self.neighbours = self._neighbour_layer(h)
         self.blocks = nn.ModuleList(
             [MapBlock(h, config.num_heads, config.cond_dim, config.dropout) for _ in range(config.depth)]
         )
@@ -86,13 +88,16 @@ class TransformerDenoiser(Denoiser):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
 
-    def _forward(self, x, t, element_mask, point_mask, cond, cond_mask, element_class):
+    def _forward(self, x, t, element_mask, point_mask, cond, cond_mask, element_class, context=None):
         b, n, p, _ = x.shape
         h = self.inp(x) + sinusoidal_embedding(torch.arange(p, device=x.device), self.config.hidden_dim).to(
             x.dtype
         )
         if self.class_emb is not None and element_class is not None:
             h = h + self.class_emb(element_class)[:, :, None]
+        if self.neighbours is not None:
+            edges = self.neighbours.edges(x[..., :2], point_mask, element_class, *(context or ()))
+            h = h + self.neighbours(h, edges)
         c = self.time(t)
         for block in self.blocks:
             h = block(h, c, element_mask, point_mask, cond, cond_mask)

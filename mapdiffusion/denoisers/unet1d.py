@@ -53,8 +53,10 @@ class UNet1DDenoiser(Denoiser):
     Each element is a sequence of P points. Its FiLM vector is the step embedding plus a scene
     context: element embeddings (masked means of the first features) pass through masked
     self-attention across elements — and cross-attention to condition tokens, when given — so the
-    context is permutation-equivariant over elements. Any ``P >= 2`` works: the sequence is padded
-    (with masked points) to a multiple of ``2**levels`` inside and cropped back.
+    context is permutation-equivariant over elements. With ``DenoiserConfig.neighbours`` the first
+    features also read the geometry of each point's nearest points on other elements. Any
+    ``P >= 2`` works: the sequence is padded (with masked points) to a multiple of ``2**levels``
+    inside and cropped back.
     """
 
     def __init__(self, config: DenoiserConfig) -> None:
@@ -65,6 +67,7 @@ class UNet1DDenoiser(Denoiser):
         self.time = TimestepEmbedder(c)
         self.class_emb = nn.Embedding(config.num_classes, c) if config.num_classes else None
         self.inp = nn.Conv1d(config.latent_dim, widths[0], 3, padding=1)
+        self.neighbours = self._neighbour_layer(widths[0])
         self.elem_proj = nn.Linear(widths[0], c)
         self.context = ElementContext(c, config.num_heads, config.cond_dim)
         blk = lambda i, o: FiLMResBlock(i, o, c, config.dropout)  # noqa: E731
@@ -94,7 +97,7 @@ class UNet1DDenoiser(Denoiser):
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
-    def _forward(self, x, t, element_mask, point_mask, cond, cond_mask, element_class):
+    def _forward(self, x, t, element_mask, point_mask, cond, cond_mask, element_class, context=None):
         b, n, p, _ = x.shape
         mult = 2**self.levels
         pad = (-p) % mult
@@ -102,6 +105,10 @@ class UNet1DDenoiser(Denoiser):
         m = F.pad(rearrange(point_mask, "b n p -> (b n) 1 p"), (0, pad)).to(x.dtype)
 
         h = self.inp(h) * m
+        if self.neighbours is not None:
+            edges = self.neighbours.edges(x[..., :2], point_mask, element_class, *(context or ()))
+            near = self.neighbours(rearrange(h[..., :p], "(b n) c p -> b n p c", b=b), edges)
+            h = h + F.pad(rearrange(near, "b n p c -> (b n) c p"), (0, pad)) * m
         elem = self.elem_proj(masked_mean(rearrange(h, "g c l -> g l c"), m[:, 0] > 0, dim=1))
         elem = rearrange(elem, "(b n) c -> b n c", b=b)
         if self.class_emb is not None and element_class is not None:

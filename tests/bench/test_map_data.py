@@ -6,6 +6,7 @@ from mapdiffusion.bench.map_data import (
     AGENT_SCALE,
     HISTORY_STEPS,
     PatchSet,
+    agent_polylines,
     agent_tokens,
     simulate,
 )
@@ -49,6 +50,18 @@ def test_agent_tokens_hold_the_history_of_agents_seen_in_the_crop():
     assert hist[1, :, 2].sum() == 5  # only its valid steps are flagged
     assert tokens[0, -1] == 1.0 and tokens[1, -1] == 0.0  # vehicle flag
     assert not tokens[2:].any()
+
+
+def test_agent_polylines_are_the_tokens_histories_in_metres():
+    tracks = _tracks()
+    tokens, mask = agent_tokens(
+        tracks, np.array([120.0, 100.0]), 0.0, time_index=29, crop=PatchConfig(), max_agents=4
+    )
+    points, valid = agent_polylines(tokens, mask)
+    assert points.shape == (4, HISTORY_STEPS, 2) and valid.shape == (4, HISTORY_STEPS)
+    np.testing.assert_allclose(points[0, :, 0], np.arange(10, 30) - 20.0, atol=1e-5)  # x = 100 + t - 120
+    np.testing.assert_allclose(points[1, -1], [-20.0, 5.0], atol=1e-5)
+    assert valid[0].all() and valid[1].sum() == 5 and not valid[2:].any()
 
 
 def test_simulate_keeps_classes_of_false_positives():

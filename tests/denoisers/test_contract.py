@@ -10,7 +10,12 @@ from mapdiffusion.denoisers import CORES, DenoiserConfig, build_denoiser
 VARIANTS = [
     pytest.param(dict(kind=kind, **extra), id=f"{kind}-{name}")
     for kind in sorted(CORES)
-    for name, extra in [("plain", {}), ("cond+classes", dict(cond_dim=6, num_classes=4))]
+    for name, extra in [
+        ("plain", {}),
+        ("cond+classes", dict(cond_dim=6, num_classes=4)),
+        ("neighbours", dict(neighbours=4, num_classes=4)),
+        ("neighbours+context", dict(neighbours=4, num_classes=4, context_polylines=True)),
+    ]
 ]
 B, N, P, D, M = 3, 5, 9, 2, 4
 
@@ -47,6 +52,12 @@ def _inputs(variant, seed=0, dtype=torch.float32):
         kw["cond_mask"] = cm
     if variant.get("num_classes"):
         kw["element_class"] = torch.randint(0, variant["num_classes"], (B, N), generator=g)
+    if variant.get("context_polylines"):
+        kw["context_polylines"] = torch.randn(B, M, 3, D, generator=g).to(dtype)
+        ctx_mask = torch.ones(B, M, 3, dtype=torch.bool)
+        ctx_mask[0, 2, 1:] = False
+        ctx_mask[2, 3] = False
+        kw["context_mask"] = ctx_mask
     return x, t, kw
 
 
@@ -118,6 +129,11 @@ def test_padded_entries_change_no_valid_output(variant, fill):
         cond = kw["cond"].clone()
         cond[~kw["cond_mask"]] = 1e3
         torch.testing.assert_close(model(x, t, **{**kw, "cond": cond}), out, atol=1e-5, rtol=1e-5)
+    if "context_polylines" in kw:
+        ctx = kw["context_polylines"].clone()
+        ctx[~kw["context_mask"]] = fill
+        out_c = model(x, t, **{**kw, "context_polylines": ctx})
+        torch.testing.assert_close(out_c, out, atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.parametrize("variant", VARIANTS)

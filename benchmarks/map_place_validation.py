@@ -1,0 +1,109 @@
+"""Validate bench-map refiners on training places held out from their training (the test split is never read).
+
+bench-map's own validation draws fresh errors on the patches the refiners trained on, so it cannot
+see a refiner that learned the training places instead of maps. This script trains on three of the
+five training places and scores on the other two (nuScenes 0103 and 0655 by default), under the
+conditions that decide issue 3's targets: severity 1 and 0 with all components, and offset,
+truncation and jitter alone, at the deterministic start with one step.
+
+    python benchmarks/map_place_validation.py --data ../shared/data --out runs/map \\
+        --steps 600 1800 --neighbours 0 8
+
+Each ``(steps, neighbours)`` pair trains one U-Net with bench-map's settings (about 3 minutes per
+600 steps on two cores, 50 % more with neighbours).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mapdiffusion.bench import map_methods as mm
+from mapdiffusion.bench.map_bench import BenchConfig, choose_t_trunc
+from mapdiffusion.bench.map_data import build_patch_set, simulate, training_draws
+from mapdiffusion.bench.map_report import score
+from mapdiffusion.data import discover_scenes, split_scenes
+
+CONDITIONS = ((1.0, "all"), (0.0, "all"), (1.0, "offset"), (1.0, "truncation"), (1.0, "jitter"))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, required=True)
+    parser.add_argument("--out", type=Path, required=True, help="folder of bench-map's patch cache")
+    parser.add_argument("--hold-out", nargs="+", default=["nuscenes:0103", "nuscenes:0655"])
+    parser.add_argument("--steps", nargs="+", type=int, default=[600])
+    parser.add_argument("--neighbours", nargs="+", type=int, default=[0])
+    parser.add_argument("--core", default="unet1d", choices=["unet1d", "transformer"])
+    parser.add_argument("--tracks", action="store_true", help="neighbour layers also read agent tracks")
+    args = parser.parse_args()
+    cfg = BenchConfig()
+    refs = split_scenes(discover_scenes(args.data), "train")
+    unknown = set(args.hold_out) - {r.name for r in refs}
+    if unknown:
+        raise SystemExit(f"--hold-out names no training scene: {sorted(unknown)}")
+    cache = args.out / "cache"
+    train = build_patch_set([r for r in refs if r.name not in args.hold_out], cache, seed=cfg.seed)
+    val = build_patch_set([r for r in refs if r.name in args.hold_out], cache, seed=cfg.seed)
+    t_trunc, _ = choose_t_trunc(train, cfg.seed)
+    online, joint = training_draws(train, cfg.num_draws, seed=cfg.seed)
+    sims = {c: simulate(val, *c, seed=500 + i, false_positive_rate=0.0) for i, c in enumerate(CONDITIONS)}
+    n = val.gt.shape[1]
+
+    def scored(name, pred):
+        out = {}
+        for c, sim in sims.items():
+            r = score(
+                pred(sim), val.gt, val.mask, sim.joint, sim.online_mask, sim.classes, val.classes, False
+            )
+            out[f"{c[0]:g}/{c[1]}"] = {k: r[k] for k in ("l2_m", "chamfer_m", "heading_deg")}
+        moved = np.linalg.norm(pred(sims[(0.0, "all")])[:, :n] - sims[(0.0, "all")].online[:, :n], axis=-1)
+        out["moved_at_0_m"] = float(moved[sims[(0.0, "all")].joint].mean())
+        return {"method": name, **out}
+
+    rows = [scored("identity", lambda sim: sim.online)]
+    for steps in args.steps:
+        for k in args.neighbours:
+            name = f"{args.core}/steps={steps}/neighbours={k}" + ("+tracks" if args.tracks and k else "")
+            method = mm.LearnedMethod(name, args.core, neighbours=k, tracks=args.tracks and k > 0)
+            model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth)
+            start = time.perf_counter()
+            mm.train_model(
+                model,
+                method,
+                train,
+                online,
+                joint,
+                steps,
+                cfg.batch_size,
+                cfg.lr,
+                cfg.seed,
+                deterministic_fraction=cfg.deterministic_fraction,
+            )
+            seconds = time.perf_counter() - start
+
+            def refined(sim, model=model, method=method):
+                return mm.refine_set(
+                    model, method, val, sim.online, sim.online_mask, sim.classes, "deterministic", 1
+                )
+
+            rows.append({**scored(method.name, refined), "train_s": seconds})
+    print(f"train {len(train)} patches, validation {len(val)} patches ({', '.join(args.hold_out)})")
+    heads = [f"{c[0]:g}/{c[1]}" for c in CONDITIONS]
+    print(f"{'method':36s} " + " ".join(f"{h:>18s}" for h in heads) + "  moved@0")
+    print(f"{'':36s} " + " ".join(f"{'L2 / Ch / head':>18s}" for _ in heads))
+    for r in rows:
+        cells = " ".join(
+            f"{r[h]['l2_m']:6.3f}/{r[h]['chamfer_m']:5.3f}/{r[h]['heading_deg']:5.1f}" for h in heads
+        )
+        print(f"{r['method']:36s} {cells}  {r['moved_at_0_m']:.3f}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "place_validation.json").write_text(json.dumps({"rows": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
