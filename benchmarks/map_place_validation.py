@@ -31,6 +31,29 @@ from mapdiffusion.data import discover_scenes, split_scenes
 CONDITIONS = ((1.0, "all"), (0.0, "all"), (1.0, "offset"), (1.0, "truncation"), (1.0, "jitter"))
 
 
+def movement_parts(before: np.ndarray, after: np.ndarray, valid: np.ndarray) -> dict:
+    """How a refiner moved a map (m, mean over valid points): along or across each element, at its
+    two ends or in its middle third, and as a per-element mean shift.
+
+    Shapes:
+        before, after ``(B, N, P, 2)``; valid ``(B, N)``.
+    """
+    d = after - before
+    tan = np.gradient(before, axis=2)
+    tan /= np.linalg.norm(tan, axis=-1, keepdims=True) + 1e-9
+    along = np.abs((d * tan).sum(-1))
+    across = np.abs(d[..., 1] * tan[..., 0] - d[..., 0] * tan[..., 1])
+    norm = np.linalg.norm(d, axis=-1)
+    p = before.shape[2]
+    return {
+        "along_m": float(along[valid].mean()),
+        "across_m": float(across[valid].mean()),
+        "ends_m": float(norm[:, :, [0, -1]][valid].mean()),
+        "middle_m": float(norm[:, :, p // 3 : p - p // 3][valid].mean()),
+        "element_shift_m": float(np.linalg.norm(d.mean(axis=2), axis=-1)[valid].mean()),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, required=True)
@@ -40,6 +63,7 @@ def main() -> None:
     parser.add_argument("--neighbours", nargs="+", type=int, default=[0])
     parser.add_argument("--core", default="unet1d", choices=["unet1d", "transformer"])
     parser.add_argument("--tracks", action="store_true", help="neighbour layers also read agent tracks")
+    parser.add_argument("--rotate", type=float, default=0.0, help="rotation augmentation (deg)")
     args = parser.parse_args()
     cfg = BenchConfig()
     refs = split_scenes(discover_scenes(args.data), "train")
@@ -61,14 +85,17 @@ def main() -> None:
                 pred(sim), val.gt, val.mask, sim.joint, sim.online_mask, sim.classes, val.classes, False
             )
             out[f"{c[0]:g}/{c[1]}"] = {k: r[k] for k in ("l2_m", "chamfer_m", "heading_deg")}
-        moved = np.linalg.norm(pred(sims[(0.0, "all")])[:, :n] - sims[(0.0, "all")].online[:, :n], axis=-1)
-        out["moved_at_0_m"] = float(moved[sims[(0.0, "all")].joint].mean())
+        clean = sims[(0.0, "all")]
+        moved = pred(clean)[:, :n]
+        out["moved_at_0_m"] = float(np.linalg.norm(moved - clean.online[:, :n], axis=-1)[clean.joint].mean())
+        out["movement_at_0"] = movement_parts(clean.online[:, :n], moved, clean.joint)
         return {"method": name, **out}
 
     rows = [scored("identity", lambda sim: sim.online)]
     for steps in args.steps:
         for k in args.neighbours:
             name = f"{args.core}/steps={steps}/neighbours={k}" + ("+tracks" if args.tracks and k else "")
+            name += f"/rotate={args.rotate:g}" if args.rotate else ""
             method = mm.LearnedMethod(name, args.core, neighbours=k, tracks=args.tracks and k > 0)
             model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth)
             start = time.perf_counter()
@@ -83,6 +110,7 @@ def main() -> None:
                 cfg.lr,
                 cfg.seed,
                 deterministic_fraction=cfg.deterministic_fraction,
+                rotation_deg=args.rotate,
             )
             seconds = time.perf_counter() - start
 
@@ -101,6 +129,15 @@ def main() -> None:
             f"{r[h]['l2_m']:6.3f}/{r[h]['chamfer_m']:5.3f}/{r[h]['heading_deg']:5.1f}" for h in heads
         )
         print(f"{r['method']:36s} {cells}  {r['moved_at_0_m']:.3f}")
+    print(
+        "\nmovement of a correct map (severity 0), m: along / across the element, ends / middle, element shift"
+    )
+    for r in rows[1:]:
+        m = r["movement_at_0"]
+        print(
+            f"{r['method']:36s} {m['along_m']:.3f} / {m['across_m']:.3f}, {m['ends_m']:.3f} / {m['middle_m']:.3f},"
+            f" {m['element_shift_m']:.3f}"
+        )
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "place_validation.json").write_text(json.dumps({"rows": rows}, indent=2))
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -71,6 +72,15 @@ def _flip_y(gt, online, agents):
     return gt, online, agents
 
 
+def _rotate(gt, online, agents, angle: float):
+    """Rotate patches about the ego by ``angle`` (rad): the road turned a little is still a road."""
+    c, s = math.cos(angle), math.sin(angle)
+    rot = torch.tensor([[c, -s], [s, c]], dtype=gt.dtype)
+    xy = agents[..., : 3 * HISTORY_STEPS].reshape(*agents.shape[:-1], HISTORY_STEPS, 3)
+    xy = torch.cat([xy[..., :2] @ rot.T, xy[..., 2:]], dim=-1).reshape(*agents.shape[:-1], -1)
+    return gt @ rot.T, online @ rot.T, torch.cat([xy, agents[..., 3 * HISTORY_STEPS :]], dim=-1)
+
+
 def train_model(
     model: MapDiffusion,
     method: LearnedMethod,
@@ -83,8 +93,12 @@ def train_model(
     seed: int = 0,
     progress: Callable | None = None,
     deterministic_fraction: float = 0.0,
+    rotation_deg: float = 0.0,
 ) -> list[float]:
     """Train on draw-major online maps (``online[i]`` belongs to patch ``i % len(patches)``).
+
+    Each batch is mirrored left-right with probability 1/2 and, with ``rotation_deg > 0``, rotated
+    about the ego by an angle drawn from ``U(-rotation_deg, rotation_deg)``.
 
     ``deterministic_fraction`` goes to :meth:`~mapdiffusion.MapDiffusion.loss` (ignored by the
     regression ablation, which always trains the deterministic start).
@@ -117,6 +131,9 @@ def train_model(
         gt, on, agents = gt_all[p, :n], online_all[idx, :n], agents_all[p]
         if torch.rand((), generator=gen) < 0.5:
             gt, on, agents = _flip_y(gt, on, agents)
+        if rotation_deg > 0:
+            angle = math.radians(rotation_deg) * (2 * float(torch.rand((), generator=gen)) - 1)
+            gt, on, agents = _rotate(gt, on, agents, angle)
         kw = dict(element_mask=em[:, :n], element_class=cls_all[p, :n])
         if method.agents:
             kw.update(cond=agents, cond_mask=amask_all[p])
