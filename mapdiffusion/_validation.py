@@ -69,6 +69,29 @@ def resolve_masks(
     return element_mask, point_mask & element_mask[..., None]
 
 
+def check_context(
+    context: torch.Tensor | None, context_mask: torch.Tensor | None, batch: int, dim: int, what: str = ""
+) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """Check context polylines ``(B, M, S, D)`` and their ``(B, M, S)`` mask; zero the masked points.
+
+    ``what`` ends the shape error (e.g. which codec asks for ``D``).
+    """
+    if context is None:
+        if context_mask is not None:
+            raise ValueError("context_mask was given without context_polylines")
+        return None, None
+    check_tensor("context_polylines", context, 4, f"(B={batch}, M, S, D={dim})")
+    if context.shape[0] != batch or context.shape[-1] != dim:
+        raise ValueError(
+            f"context_polylines must have shape (B={batch}, M, S, D={dim}){what}, got {tuple(context.shape)}"
+        )
+    if context_mask is None:
+        context_mask = torch.ones(context.shape[:3], dtype=torch.bool, device=context.device)
+    check_mask("context_mask", context_mask, tuple(context.shape[:3]), "(B, M, S)", context.device)
+    check_finite("context_polylines", context, context_mask)
+    return context.masked_fill(~context_mask[..., None], 0.0), context_mask
+
+
 def check_condition(
     cond: torch.Tensor | None, cond_mask: torch.Tensor | None, batch: int, cond_dim: int, ref: torch.Tensor
 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from mapdiffusion import samplers
-from mapdiffusion._validation import check_finite, check_mask, check_same, check_tensor, resolve_masks
+from mapdiffusion._validation import check_context, check_finite, check_same, check_tensor, resolve_masks
 from mapdiffusion.config import MapDiffusionConfig
 from mapdiffusion.denoisers import build_denoiser
 from mapdiffusion.schedules import NoiseSchedule, Prediction, Truncation, from_x0
@@ -103,30 +103,9 @@ class MapDiffusion(nn.Module):
 
     def _context(self, context_polylines, context_mask, batch: int):
         """Context polylines in the latent (encoded like the map), or ``(None, None)``."""
-        if context_polylines is None:
-            if context_mask is not None:
-                raise ValueError("context_mask was given without context_polylines")
-            return None, None
-        d = self.codec.input_dim
-        check_tensor("context_polylines", context_polylines, 4, f"(B={batch}, M, S, D={d})")
-        if context_polylines.shape[0] != batch or context_polylines.shape[-1] != d:
-            raise ValueError(
-                f"context_polylines must have shape (B={batch}, M, S, D={d}) for the {self.codec.name} "
-                f"codec, got {tuple(context_polylines.shape)}"
-            )
-        if context_mask is None:
-            context_mask = torch.ones(
-                context_polylines.shape[:3], dtype=torch.bool, device=context_polylines.device
-            )
-        check_mask(
-            "context_mask",
-            context_mask,
-            tuple(context_polylines.shape[:3]),
-            "(B, M, S)",
-            context_polylines.device,
-        )
-        check_finite("context_polylines", context_polylines, context_mask)
-        return self.codec.encode(context_polylines.masked_fill(~context_mask[..., None], 0.0)), context_mask
+        what = f" for the {self.codec.name} codec"
+        context, mask = check_context(context_polylines, context_mask, batch, self.codec.input_dim, what)
+        return (None, None) if context is None else (self.codec.encode(context), mask)
 
     def noise_scale(self, t: int | None = None) -> float:
         """``σ_t = sqrt((1 - ᾱ_t)/ᾱ_t)`` in latent units at ``t`` (default ``t_trunc``).

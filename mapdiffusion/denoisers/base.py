@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-from mapdiffusion._validation import check_condition, check_finite, check_mask, check_tensor, resolve_masks
+from mapdiffusion._validation import check_condition, check_context, check_finite, check_tensor, resolve_masks
 from mapdiffusion.denoisers.neighbours import NeighbourGeometry
 
 
@@ -150,28 +150,14 @@ class Denoiser(nn.Module):
         return out.masked_fill(~point_mask[..., None], 0.0)
 
     def _check_context(self, context, context_mask, sample):
-        if context is None:
-            if context_mask is not None:
-                raise ValueError("context_mask was given without context_polylines")
-            return None, None
-        if not self.config.context_polylines:
+        if context is not None and not self.config.context_polylines:
             raise ValueError(
                 "context_polylines was given but this denoiser was built with context_polylines=False"
             )
-        d = self.config.latent_dim
-        b = sample.shape[0]
-        check_tensor("context_polylines", context, 4, f"(B={b}, M, S, D={d})")
-        if context.shape[0] != b or context.shape[-1] != d:
-            raise ValueError(
-                f"context_polylines must have shape (B={b}, M, S, D={d}), got {tuple(context.shape)}"
-            )
-        if context_mask is None:
-            context_mask = torch.ones(context.shape[:3], dtype=torch.bool, device=context.device)
-        check_mask("context_mask", context_mask, tuple(context.shape[:3]), "(B, M, S)", context.device)
-        check_finite("context_polylines", context, context_mask)
-        if context.dtype != sample.dtype:
+        context, context_mask = check_context(context, context_mask, sample.shape[0], self.config.latent_dim)
+        if context is not None and context.dtype != sample.dtype:
             raise TypeError(f"context_polylines is {context.dtype} but sample is {sample.dtype}")
-        return context.masked_fill(~context_mask[..., None], 0.0)[..., :2], context_mask
+        return (None, None) if context is None else (context[..., :2], context_mask)
 
     def _forward(
         self,

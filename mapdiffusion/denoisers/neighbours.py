@@ -11,9 +11,8 @@ its ``k`` nearest points ``j`` on other valid elements, the edge descriptor is
     ``g_ij = [<x_j - x_i, u_i> / s, <x_j - x_i, n_i> / s, ||x_j - x_i|| / s, <u_j, u_i>, <u_j, n_i>]``
 
 with ``s`` the ``scale`` (latent units), plus an embedding of ``j``'s element class. Point ``i`` attends
-over its edges with its own feature as the query: ``out_i = sum_j softmax_j(q_i · k_ij) v_ij``,
-``k_ij, v_ij`` linear in ``MLP(g_ij)``. The descriptor is invariant to rotating and translating the
-scene and the attention is equivariant to permuting the elements, as the unordered axis requires.
+over its edges with its own feature as the query (vector attention, see :class:`NeighbourGeometry`).
+The descriptor is invariant to rotating and translating the scene and the attention is equivariant to permuting the elements, as the unordered axis requires.
 
 Context polylines (the tracks of the agents observed in the scene, say) can join the candidates:
 they are read, never refined, and they carry what no map element can, an absolute anchor. A
@@ -110,7 +109,8 @@ class NeighbourGeometry(nn.Module):
 
     Shapes:
         ``edges(pos (B, N, P, 2), point_mask (B, N, P), element_class (B, N) | None, context
-        (B, M, S, 2) | None, context_mask (B, M, S) | None)`` → an opaque tuple; ``forward(h (B, N, P, dim), edges)`` → ``(B, N, P, dim)``, zero for a point with no
+        (B, M, S, 2) | None, context_mask (B, M, S) | None)`` → an opaque tuple;
+        ``forward(h (B, N, P, dim), edges)`` → ``(B, N, P, dim)``, zero for a point with no
         neighbour.
     """
 

@@ -199,3 +199,22 @@ def test_context_needs_a_layer_built_for_it():
         core(pos, torch.tensor([3]), context_polylines=torch.zeros(2, 1, 5, 2))
     with pytest.raises(ValueError, match="context_mask was given without context_polylines"):
         core(pos, torch.tensor([3]), context_mask=tmask)
+
+
+def test_bad_context_names_the_argument():
+    pos, mask, track, tmask = _line_scene()
+    core = build_denoiser(
+        DenoiserConfig(latent_dim=2, hidden_dim=16, depth=1, neighbours=3, context_polylines=True)
+    )
+    t = torch.tensor([3])
+    bad = track.clone()
+    bad[0, 0, 2, 0] = float("nan")
+    with pytest.raises(ValueError, match="context_polylines"):
+        core(pos, t, context_polylines=bad)
+    hidden = tmask.clone()
+    hidden[0, 0, 2] = False  # a masked NaN is padding, not an error
+    core(pos, t, context_polylines=bad, context_mask=hidden)
+    with pytest.raises(ValueError, match="context_mask"):
+        core(pos, t, context_polylines=track, context_mask=tmask[:, :1])
+    with pytest.raises(TypeError, match="context_polylines is torch.float64"):
+        core(pos, t, context_polylines=track.double())
