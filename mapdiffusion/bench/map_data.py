@@ -86,15 +86,19 @@ def agent_tokens(tracks, origin, heading, time_index: int, crop: PatchConfig, ma
     return tokens, mask
 
 
-def agent_polylines(tokens, mask):
+def agent_polylines(tokens, mask, vehicles_only: bool = False):
     """The agent tokens' histories as polylines in metres (numpy or torch, as given).
+
+    ``vehicles_only`` masks out every agent whose vehicle flag is off (a pedestrian's track says
+    nothing about where the lanes are).
 
     Shapes:
         tokens ``(..., M, AGENT_DIM)``, mask ``(..., M)`` → points ``(..., M, HISTORY_STEPS, 2)``
         and their validity ``(..., M, HISTORY_STEPS)``.
     """
     hist = tokens[..., :-1].reshape(*tokens.shape[:-1], HISTORY_STEPS, 3)
-    return hist[..., :2] * AGENT_SCALE, (hist[..., 2] > 0.5) & mask[..., None]
+    keep = mask & (tokens[..., -1] > 0.5) if vehicles_only else mask
+    return hist[..., :2] * AGENT_SCALE, (hist[..., 2] > 0.5) & keep[..., None]
 
 
 def build_patch_set(

@@ -32,7 +32,7 @@ class LearnedMethod:
         agents: condition on agent-history tokens.
         regression: train as a plain one-shot regressor (no diffusion noise), the ablation.
         neighbours: ``DenoiserConfig.neighbours`` (0: the core reads no neighbour geometry).
-        tracks: the neighbour layer also reads the agent histories as context polylines.
+        tracks: the neighbour layer also reads the vehicles' histories as context polylines.
     """
 
     name: str
@@ -138,7 +138,7 @@ def train_model(
         if method.agents:
             kw.update(cond=agents, cond_mask=amask_all[p])
         if method.tracks:
-            kw.update(zip(("context_polylines", "context_mask"), agent_polylines(agents, amask_all[p])))
+            kw.update(_track_inputs(agents, amask_all[p]))
         loss = model.loss(
             on,
             gt,
@@ -164,6 +164,12 @@ def train_model(
     return losses
 
 
+def _track_inputs(agents: torch.Tensor, agent_mask: torch.Tensor) -> dict:
+    """The vehicles' histories as the ``context_polylines`` keyword inputs of a tracks method."""
+    points, valid = agent_polylines(agents, agent_mask, vehicles_only=True)
+    return {"context_polylines": points, "context_mask": valid}
+
+
 def _trim(mask: torch.Tensor) -> int:
     """Element slots a batch needs: up to its last valid slot (patches pad at the end)."""
     valid = mask.any(0).nonzero()
@@ -186,10 +192,9 @@ def _batch_inputs(method, patches, online, online_mask, classes, size: int):
                 cond=torch.as_tensor(patches.agents[sl]), cond_mask=torch.as_tensor(patches.agent_mask[sl])
             )
         if method.tracks:
-            tracks = agent_polylines(
-                torch.as_tensor(patches.agents[sl]), torch.as_tensor(patches.agent_mask[sl])
+            kw.update(
+                _track_inputs(torch.as_tensor(patches.agents[sl]), torch.as_tensor(patches.agent_mask[sl]))
             )
-            kw.update(zip(("context_polylines", "context_mask"), tracks))
         yield sl, n, torch.as_tensor(online[sl, :n]), kw
 
 

@@ -62,6 +62,8 @@ def test_agent_polylines_are_the_tokens_histories_in_metres():
     np.testing.assert_allclose(points[0, :, 0], np.arange(10, 30) - 20.0, atol=1e-5)  # x = 100 + t - 120
     np.testing.assert_allclose(points[1, -1], [-20.0, 5.0], atol=1e-5)
     assert valid[0].all() and valid[1].sum() == 5 and not valid[2:].any()
+    _, vehicles = agent_polylines(tokens, mask, vehicles_only=True)
+    assert vehicles[0].all() and not vehicles[1:].any()  # agent 1 (second nearest) is a pedestrian
 
 
 def test_simulate_keeps_classes_of_false_positives():

@@ -1,5 +1,6 @@
 import math
 
+import numpy as np
 import torch
 
 from mapdiffusion.bench.map_data import AGENT_DIM, HISTORY_STEPS
@@ -17,3 +18,57 @@ def test_rotation_turns_maps_and_agent_histories_together_and_keeps_the_flags():
     torch.testing.assert_close(hist_r[..., :2], torch.stack([-hist[..., 1], hist[..., 0]], -1))
     torch.testing.assert_close(hist_r[..., 2], hist[..., 2])  # validity flags
     torch.testing.assert_close(ag_r[..., -1], agents[..., -1])  # vehicle flag
+
+
+def _patches_with_agents():
+    import numpy as np
+
+    from mapdiffusion.bench.map_data import PatchSet
+    from mapdiffusion.synthetic import synthetic_batch
+
+    batch = synthetic_batch(3, seed=0)
+    rng = np.random.default_rng(0)
+    agents = np.zeros((3, 2, AGENT_DIM), np.float32)
+    hist = agents[..., :-1].reshape(3, 2, HISTORY_STEPS, 3)
+    hist[..., 0] = np.linspace(-1, 1, HISTORY_STEPS)  # x / AGENT_SCALE along the patch
+    hist[..., 1] = rng.uniform(-0.5, 0.5, (3, 2, 1))
+    hist[..., 2] = 1.0
+    agents[..., :-1] = hist.reshape(3, 2, -1)
+    agents[:, 0, -1] = 1.0  # agent 0 is a vehicle, agent 1 a pedestrian
+    mask = np.ones((3, 2), bool)
+    patches = PatchSet(
+        batch.points.astype(np.float32),
+        batch.element_mask,
+        np.where(batch.element_mask, batch.classes, 0),
+        agents,
+        mask,
+        np.array(["s"] * 3),
+    )
+    return patches
+
+
+def _shifted(patches, agent, dy):
+    import dataclasses
+
+    agents = patches.agents.copy()
+    agents[:, agent, 1 : 3 * HISTORY_STEPS : 3] += dy
+    return dataclasses.replace(patches, agents=agents)
+
+
+def test_a_tracks_refiner_reads_the_vehicles_tracks_and_only_theirs():
+    from mapdiffusion.bench import map_methods as mm
+
+    patches = _patches_with_agents()
+    method = mm.LearnedMethod("t", "transformer", neighbours=4, tracks=True)
+    torch.manual_seed(0)
+    model = mm.build_model(method, 5, 16, 1)
+    with torch.no_grad():
+        for p in model.parameters():
+            if p.abs().max() == 0:
+                p.normal_(0, 0.05)
+    args = (patches.gt + 0.3, patches.mask, patches.classes, "deterministic", 1)
+    base = mm.refine_set(model, method, patches, *args)
+    vehicle_moved = mm.refine_set(model, method, _shifted(patches, 0, 0.1), *args)
+    pedestrian_moved = mm.refine_set(model, method, _shifted(patches, 1, 0.1), *args)
+    assert not np.allclose(vehicle_moved, base)
+    np.testing.assert_array_equal(pedestrian_moved, base)
