@@ -64,6 +64,7 @@ def main() -> None:
     parser.add_argument("--core", default="unet1d", choices=["unet1d", "transformer"])
     parser.add_argument("--tracks", action="store_true", help="neighbour layers also read agent tracks")
     parser.add_argument("--rotate", type=float, default=0.0, help="rotation augmentation (deg)")
+    parser.add_argument("--clean", type=float, default=0.1, help="share of clean training draws")
     args = parser.parse_args()
     cfg = BenchConfig()
     refs = split_scenes(discover_scenes(args.data), "train")
@@ -74,7 +75,7 @@ def main() -> None:
     train = build_patch_set([r for r in refs if r.name not in args.hold_out], cache, seed=cfg.seed)
     val = build_patch_set([r for r in refs if r.name in args.hold_out], cache, seed=cfg.seed)
     t_trunc, _ = choose_t_trunc(train, cfg.seed)
-    online, joint = training_draws(train, cfg.num_draws, seed=cfg.seed)
+    online, joint = training_draws(train, cfg.num_draws, seed=cfg.seed, clean_fraction=args.clean)
     sims = {c: simulate(val, *c, seed=500 + i, false_positive_rate=0.0) for i, c in enumerate(CONDITIONS)}
     n = val.gt.shape[1]
 
@@ -96,6 +97,7 @@ def main() -> None:
         for k in args.neighbours:
             name = f"{args.core}/steps={steps}/neighbours={k}" + ("+tracks" if args.tracks and k else "")
             name += f"/rotate={args.rotate:g}" if args.rotate else ""
+            name += f"/clean={args.clean:g}" if args.clean != 0.1 else ""
             method = mm.LearnedMethod(name, args.core, neighbours=k, tracks=args.tracks and k > 0)
             model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth)
             start = time.perf_counter()

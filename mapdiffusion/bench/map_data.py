@@ -178,16 +178,21 @@ def simulate(
     return OnlineSet(online.astype(np.float32), online_mask, joint, classes)
 
 
-def training_draws(patches: PatchSet, num_draws: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def training_draws(
+    patches: PatchSet, num_draws: int, seed: int = 0, clean_fraction: float = 0.1
+) -> tuple[np.ndarray, np.ndarray]:
     """``num_draws`` online maps per training patch under a mixture of error conditions.
 
-    Each patch and draw gets its own condition: 10 % clean (severity 0, so the refiner learns to
-    leave a correct map alone), 30 % one random component at severity ~U(0.25, 2), and 60 % all
-    components at severity ~U(0.25, 2). Only the N ground-truth slots are kept (no false positives).
+    Each patch and draw gets its own condition: ``clean_fraction`` clean (severity 0, so the refiner
+    learns to leave a correct map alone), 30 % one random component at severity ~U(0.25, 2), and the
+    rest all components at severity ~U(0.25, 2). Only the N ground-truth slots are kept (no false
+    positives).
 
     Returns:
         ``online (num_draws·B, N, P, 2)`` and ``joint mask (num_draws·B, N)``, draw-major.
     """
+    if not 0.0 <= clean_fraction <= 0.7:
+        raise ValueError(f"clean_fraction must lie in [0, 0.7], got {clean_fraction}")
     rng = np.random.default_rng(seed)
     components = ["offset", "rotation", "bending", "jitter", "truncation", "dropout"]
     n = patches.gt.shape[1]
@@ -196,8 +201,8 @@ def training_draws(patches: PatchSet, num_draws: int, seed: int = 0) -> tuple[np
     for d in range(num_draws):
         for b in range(len(patches)):
             u = rng.random()
-            severity = 0.0 if u < 0.1 else float(rng.uniform(0.25, 2.0))
-            component = str(rng.choice(components)) if 0.1 <= u < 0.4 else "all"
+            severity = 0.0 if u < clean_fraction else float(rng.uniform(0.25, 2.0))
+            component = str(rng.choice(components)) if clean_fraction <= u < clean_fraction + 0.3 else "all"
             config = OnlineErrorConfig(severity=severity, false_positive_rate=0.0)
             out, m, _ = simulate_online_map(
                 patches.gt[b], patches.mask[b], config, rng=int(rng.integers(2**31)), component=component

@@ -9,6 +9,7 @@ from mapdiffusion.bench.map_data import (
     agent_polylines,
     agent_tokens,
     simulate,
+    training_draws,
 )
 from mapdiffusion.cli import build_parser
 from mapdiffusion.data import AgentType, PatchConfig, Tracks
@@ -89,3 +90,28 @@ def test_cli_has_the_benchmarks():
     args = parser.parse_args(["bench-map", "--data", "d", "--out", "o", "--quick"])
     assert args.quick and args.data == "d"
     assert parser.parse_args(["bench-latency"]).repeats == 10
+
+
+def test_training_draws_hold_the_share_of_clean_maps_asked_for():
+    batch = synthetic_batch(40, seed=1)
+    patches = PatchSet(
+        batch.points.astype(np.float32),
+        batch.element_mask,
+        np.where(batch.element_mask, batch.classes, 0),
+        np.zeros((40, 1, AGENT_DIM), np.float32),
+        np.zeros((40, 1), bool),
+        np.array(["s"] * 40),
+    )
+
+    def clean_share(fraction):
+        online, joint = training_draws(patches, 2, seed=0, clean_fraction=fraction)
+        gt = np.concatenate([patches.gt, patches.gt])
+        same = [np.array_equal(online[i][joint[i]], gt[i][joint[i]]) for i in range(len(online))]
+        return np.mean(same)
+
+    # a draw of the dropout component alone also leaves its kept elements exact (about 5 %)
+    base = clean_share(0.0)
+    assert base < 0.2
+    assert 0.35 < clean_share(0.5) - base < 0.65
+    with pytest.raises(ValueError, match="clean_fraction"):
+        training_draws(patches, 1, clean_fraction=0.9)
