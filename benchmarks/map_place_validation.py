@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from mapdiffusion.bench import map_methods as mm
 from mapdiffusion.bench.map_bench import BenchConfig, choose_t_trunc
@@ -80,14 +81,13 @@ def main() -> None:
     n = val.gt.shape[1]
 
     def scored(name, pred):
-        out = {}
+        out, preds = {}, {}
         for c, sim in sims.items():
-            r = score(
-                pred(sim), val.gt, val.mask, sim.joint, sim.online_mask, sim.classes, val.classes, False
-            )
+            preds[c] = pred(sim)
+            r = score(preds[c], val.gt, val.mask, sim.joint, sim.online_mask, sim.classes, val.classes, False)
             out[f"{c[0]:g}/{c[1]}"] = {k: r[k] for k in ("l2_m", "chamfer_m", "heading_deg")}
         clean = sims[(0.0, "all")]
-        moved = pred(clean)[:, :n]
+        moved = preds[(0.0, "all")][:, :n]
         out["moved_at_0_m"] = float(np.linalg.norm(moved - clean.online[:, :n], axis=-1)[clean.joint].mean())
         out["movement_at_0"] = movement_parts(clean.online[:, :n], moved, clean.joint)
         return {"method": name, **out}
@@ -99,6 +99,7 @@ def main() -> None:
             name += f"/rotate={args.rotate:g}" if args.rotate else ""
             name += f"/clean={args.clean:g}" if args.clean != 0.1 else ""
             method = mm.LearnedMethod(name, args.core, neighbours=k, tracks=args.tracks and k > 0)
+            torch.manual_seed(cfg.seed)  # the initial weights, as bench-map seeds them
             model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth)
             start = time.perf_counter()
             mm.train_model(

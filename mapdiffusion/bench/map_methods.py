@@ -187,14 +187,11 @@ def _batch_inputs(method, patches, online, online_mask, classes, size: int):
         em = torch.as_tensor(online_mask[sl])
         n = _trim(em)
         kw = dict(element_mask=em[:, :n], element_class=torch.as_tensor(classes[sl, :n]))
+        agents, agent_mask = torch.as_tensor(patches.agents[sl]), torch.as_tensor(patches.agent_mask[sl])
         if method.agents:
-            kw.update(
-                cond=torch.as_tensor(patches.agents[sl]), cond_mask=torch.as_tensor(patches.agent_mask[sl])
-            )
+            kw.update(cond=agents, cond_mask=agent_mask)
         if method.tracks:
-            kw.update(
-                _track_inputs(torch.as_tensor(patches.agents[sl]), torch.as_tensor(patches.agent_mask[sl]))
-            )
+            kw.update(_track_inputs(agents, agent_mask))
         yield sl, n, torch.as_tensor(online[sl, :n]), kw
 
 

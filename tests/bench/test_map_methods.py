@@ -1,10 +1,13 @@
+import dataclasses
 import math
 
 import numpy as np
 import torch
 
-from mapdiffusion.bench.map_data import AGENT_DIM, HISTORY_STEPS
+from mapdiffusion.bench import map_methods as mm
+from mapdiffusion.bench.map_data import AGENT_DIM, HISTORY_STEPS, PatchSet
 from mapdiffusion.bench.map_methods import _rotate
+from mapdiffusion.synthetic import synthetic_batch
 
 
 def test_rotation_turns_maps_and_agent_histories_together_and_keeps_the_flags():
@@ -21,11 +24,6 @@ def test_rotation_turns_maps_and_agent_histories_together_and_keeps_the_flags():
 
 
 def _patches_with_agents():
-    import numpy as np
-
-    from mapdiffusion.bench.map_data import PatchSet
-    from mapdiffusion.synthetic import synthetic_batch
-
     batch = synthetic_batch(3, seed=0)
     rng = np.random.default_rng(0)
     agents = np.zeros((3, 2, AGENT_DIM), np.float32)
@@ -48,16 +46,12 @@ def _patches_with_agents():
 
 
 def _shifted(patches, agent, dy):
-    import dataclasses
-
     agents = patches.agents.copy()
     agents[:, agent, 1 : 3 * HISTORY_STEPS : 3] += dy
     return dataclasses.replace(patches, agents=agents)
 
 
 def test_a_tracks_refiner_reads_the_vehicles_tracks_and_only_theirs():
-    from mapdiffusion.bench import map_methods as mm
-
     patches = _patches_with_agents()
     method = mm.LearnedMethod("t", "transformer", neighbours=4, tracks=True)
     torch.manual_seed(0)

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from mapdiffusion.denoisers import CORES, DenoiserConfig, build_denoiser
-from mapdiffusion.denoisers.neighbours import NeighbourGeometry, nearest_other, tangents
+from mapdiffusion.denoisers.neighbours import NeighbourGeometry, _moving, nearest_other, tangents
 
 
 def _scene(seed=0, b=2, n=4, p=6):
@@ -176,8 +176,6 @@ def test_context_points_join_the_neighbours():
 
 def test_a_standing_agent_has_no_direction():
     _, _, track, tmask = _line_scene()
-    from mapdiffusion.denoisers.neighbours import _moving
-
     moving = _moving(track, tmask)
     assert moving[0, 0].all() and not moving[0, 1].any()
 
