@@ -33,6 +33,7 @@ class LearnedMethod:
         regression: train as a plain one-shot regressor (no diffusion noise), the ablation.
         neighbours: ``DenoiserConfig.neighbours`` (0: the core reads no neighbour geometry).
         tracks: the neighbour layer also reads the vehicles' histories as context polylines.
+        ends: ``DenoiserConfig.neighbour_ends`` (nearest endpoints of other elements per point).
     """
 
     name: str
@@ -41,6 +42,7 @@ class LearnedMethod:
     regression: bool = False
     neighbours: int = 0
     tracks: bool = False
+    ends: int = 0
 
 
 def build_model(method: LearnedMethod, t_trunc: int, hidden_dim: int, depth: int) -> MapDiffusion:
@@ -56,6 +58,7 @@ def build_model(method: LearnedMethod, t_trunc: int, hidden_dim: int, depth: int
             channel_mult=(1, 2),
             neighbours=method.neighbours,
             neighbour_scale=NEIGHBOUR_SCALE,
+            neighbour_ends=method.ends,
             context_polylines=method.tracks,
         ),
         t_trunc=t_trunc,

@@ -31,6 +31,8 @@ class DenoiserConfig:
             ``k`` nearest points on other elements in its own frame. 0 builds no such layer. It
             takes the first two latent dims as positions (a Cartesian latent).
         neighbour_scale: the length (latent units) that maps to 1 in the neighbour descriptor.
+        neighbour_ends: the neighbour layer also reads each point's nearest endpoints of other
+            elements, this many (needs ``neighbours >= 1``).
         context_polylines: the neighbour layer also reads context polylines given to ``forward``
             (e.g. the tracks of the agents observed in the scene, encoded like the map).
     """
@@ -46,6 +48,7 @@ class DenoiserConfig:
     dropout: float = 0.0
     neighbours: int = 0
     neighbour_scale: float = 0.1
+    neighbour_ends: int = 0
     context_polylines: bool = False
 
     def __post_init__(self) -> None:
@@ -61,6 +64,10 @@ class DenoiserConfig:
             raise ValueError(f"neighbours must be >= 0, got {self.neighbours}")
         if not self.neighbour_scale > 0:
             raise ValueError(f"neighbour_scale must be > 0, got {self.neighbour_scale}")
+        if self.neighbour_ends < 0:
+            raise ValueError(f"neighbour_ends must be >= 0, got {self.neighbour_ends}")
+        if self.neighbour_ends and not self.neighbours:
+            raise ValueError("neighbour_ends needs neighbours >= 1 (the layer that reads them)")
         if self.context_polylines and not self.neighbours:
             raise ValueError("context_polylines needs neighbours >= 1 (the layer that reads them)")
         if self.neighbours and self.latent_dim is not None and self.latent_dim < 2:
@@ -96,7 +103,13 @@ class Denoiser(nn.Module):
         if not c.neighbours:
             return None
         return NeighbourGeometry(
-            dim, c.num_heads, c.neighbours, c.neighbour_scale, c.num_classes, context=c.context_polylines
+            dim,
+            c.num_heads,
+            c.neighbours,
+            c.neighbour_scale,
+            c.num_classes,
+            context=c.context_polylines,
+            ends=c.neighbour_ends,
         )
 
     def forward(

@@ -8,9 +8,14 @@ the lane segment whose end it should meet. This layer gives every point that vie
 For point ``i`` (position ``x_i``, unit tangent ``u_i`` along its element, normal ``n_i``) and each of
 its ``k`` nearest points ``j`` on other valid elements, the edge descriptor is
 
-    ``g_ij = [<x_j - x_i, u_i> / s, <x_j - x_i, n_i> / s, ||x_j - x_i|| / s, <u_j, u_i>, <u_j, n_i>]``
+    ``g_ij = [<x_j - x_i, u_i> / s, <x_j - x_i, n_i> / s, ||x_j - x_i|| / s, <u_j, u_i>, <u_j, n_i>,
+    start_j, end_j]``
 
-with ``s`` the ``scale`` (latent units), plus an embedding of ``j``'s element class. Point ``i`` attends
+with ``s`` the ``scale`` (latent units), ``start_j`` / ``end_j`` 1 where ``j`` is the first / last valid
+point of its element, plus an embedding of ``j``'s element class. With ``ends > 0`` every point
+also reads the ``ends`` nearest *endpoints* of other elements, wherever they are among the points:
+the lane graph joins elements end to start, and an element cut short by the mapper ends metres
+before the segment it should meet, further away than the parallel elements beside it. Point ``i`` attends
 over its edges with its own feature as the query (vector attention, see :class:`NeighbourGeometry`).
 The descriptor is invariant to rotating and translating the scene and the attention is equivariant to permuting the elements, as the unordered axis requires.
 
@@ -29,7 +34,7 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
 
-EDGE_DIM = 5
+EDGE_DIM = 7
 
 
 def tangents(pos: torch.Tensor, point_mask: torch.Tensor) -> torch.Tensor:
@@ -49,6 +54,18 @@ def tangents(pos: torch.Tensor, point_mask: torch.Tensor) -> torch.Tensor:
     return torch.where(norm > 1e-9, d / norm.clamp(min=1e-9), fallback)
 
 
+def element_ends(point_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Whether each point is the first / the last valid point of its element.
+
+    Shapes:
+        point_mask ``(B, N, P)`` → two ``(B, N, P)`` bool.
+    """
+    count = point_mask.long().cumsum(-1)
+    first = point_mask & (count == 1)
+    last = point_mask & (count == count[..., -1:])
+    return first, last
+
+
 @torch.no_grad()
 def nearest_other(
     pos: torch.Tensor,
@@ -56,13 +73,15 @@ def nearest_other(
     k: int,
     context: torch.Tensor | None = None,
     context_mask: torch.Tensor | None = None,
+    ends: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The ``k`` nearest valid points of other elements (and of the context polylines) for every point.
+    """The ``k`` nearest valid points of other elements (and of the context polylines) for every point,
+    then its ``ends`` nearest endpoints of other elements (first or last valid points; never context).
 
     Shapes:
         pos ``(B, N, P, 2)``, point_mask ``(B, N, P)``, context ``(B, M, S, 2)``, context_mask
         ``(B, M, S)`` → index ``(B, N·P, k')`` into the flattened points (the context's after the
-        map's) and its validity ``(B, N·P, k')``, ``k' = min(k, N·P + M·S)``.
+        map's) and its validity ``(B, N·P, k')``, ``k' = min(k, N·P + M·S) + min(ends, N·P)``.
     """
     b, n, p, _ = pos.shape
     flat = rearrange(pos, "b n p d -> b (n p) d").float()
@@ -78,6 +97,15 @@ def nearest_other(
     blocked = (element[:, None] == key_element[None, :])[None] | ~key_valid[:, None, :]
     dist = dist.masked_fill(blocked, float("inf"))
     d, index = dist.topk(min(k, keys.shape[1]), dim=-1, largest=False)
+    if ends:
+        first, last = element_ends(point_mask)
+        endpoint = rearrange(first | last, "b n p -> b (n p)")
+        not_end = torch.ones_like(key_valid)
+        not_end[:, : n * p] = ~endpoint
+        d_end, index_end = dist.masked_fill(not_end[:, None, :], float("inf")).topk(
+            min(ends, n * p), dim=-1, largest=False
+        )
+        d, index = torch.cat([d, d_end], dim=-1), torch.cat([index, index_end], dim=-1)
     return index, torch.isfinite(d) & valid[..., None]
 
 
@@ -100,6 +128,7 @@ class NeighbourGeometry(nn.Module):
         dim: point feature width.
         num_heads: attention heads (``width`` must be divisible by it).
         k: neighbours per point.
+        ends: nearest endpoints of other elements per point, on top of the ``k`` neighbours.
         scale: length (latent units) that maps to 1 in the descriptor.
         num_classes: element classes embedded for the neighbour (0: none).
         width: edge feature width ``w``.
@@ -123,6 +152,7 @@ class NeighbourGeometry(nn.Module):
         num_classes: int = 0,
         width: int = 32,
         context: bool = False,
+        ends: int = 0,
     ) -> None:
         super().__init__()
         if width % num_heads:
@@ -131,7 +161,9 @@ class NeighbourGeometry(nn.Module):
             raise ValueError(f"k must be >= 1, got {k}")
         if not scale > 0:
             raise ValueError(f"scale must be > 0, got {scale}")
-        self.k, self.scale, self.num_heads = k, float(scale), num_heads
+        if ends < 0:
+            raise ValueError(f"ends must be >= 0, got {ends}")
+        self.k, self.ends, self.scale, self.num_heads = k, ends, float(scale), num_heads
         self.geo = nn.Linear(EDGE_DIM, width)
         self.class_emb = nn.Embedding(num_classes, width) if num_classes else None
         self.context_emb = nn.Parameter(torch.randn(width) * 0.02) if context else None
@@ -151,16 +183,20 @@ class NeighbourGeometry(nn.Module):
         b, n, p, _ = pos.shape
         if context is not None and self.context_emb is None:
             raise ValueError("context was given but this layer was built with context=False")
-        index, ok = nearest_other(pos, point_mask, self.k, context, context_mask)
+        index, ok = nearest_other(pos, point_mask, self.k, context, context_mask, self.ends)
         rows = torch.arange(b, device=pos.device)[:, None, None]
         tan = rearrange(tangents(pos, point_mask), "b n p d -> b (n p) d")
         flat = rearrange(pos, "b n p d -> b (n p) d")
+        key_ends = rearrange(torch.stack(element_ends(point_mask), dim=-1), "b n p two -> b (n p) two")
         keys, key_tan = flat, tan
         if context is not None:
             # a standing agent has no direction: its tangent features are zero
             ctan = tangents(context, context_mask) * _moving(context, context_mask)[..., None]
             keys = torch.cat([flat, rearrange(context, "b m s d -> b (m s) d")], dim=1)
             key_tan = torch.cat([tan, rearrange(ctan, "b m s d -> b (m s) d")], dim=1)
+            key_ends = torch.cat(
+                [key_ends, key_ends.new_zeros(b, context.shape[1] * context.shape[2], 2)], dim=1
+            )
         rel = keys[rows, index] - flat[:, :, None]
         u = tan[:, :, None]
         nrm = torch.stack([-u[..., 1], u[..., 0]], dim=-1)
@@ -175,6 +211,7 @@ class NeighbourGeometry(nn.Module):
             ],
             dim=-1,
         )
+        geo = torch.cat([geo, key_ends[rows, index].to(geo.dtype)], dim=-1)
         e = self.geo(geo)
         if self.class_emb is not None and element_class is not None:
             cls = rearrange(element_class, "b n -> b n 1").expand(-1, -1, p).reshape(b, n * p)

@@ -15,6 +15,7 @@ VARIANTS = [
         ("cond+classes", dict(cond_dim=6, num_classes=4)),
         ("neighbours", dict(neighbours=4, num_classes=4)),
         ("neighbours+context", dict(neighbours=4, num_classes=4, context_polylines=True)),
+        ("neighbours+ends", dict(neighbours=4, neighbour_ends=2, num_classes=4)),
     ]
 ]
 B, N, P, D, M = 3, 5, 9, 2, 4

@@ -6,7 +6,13 @@ import pytest
 import torch
 
 from mapdiffusion.denoisers import CORES, DenoiserConfig, build_denoiser
-from mapdiffusion.denoisers.neighbours import NeighbourGeometry, _moving, nearest_other, tangents
+from mapdiffusion.denoisers.neighbours import (
+    NeighbourGeometry,
+    _moving,
+    element_ends,
+    nearest_other,
+    tangents,
+)
 
 
 def _scene(seed=0, b=2, n=4, p=6):
@@ -55,6 +61,62 @@ def test_nearest_other_matches_brute_force():
             d = {j: float((flat[bi, j] - flat[bi, i]).norm()) for j in other}
             expected = sorted(other, key=d.get)[:3]
             assert sorted(index[bi, i][ok[bi, i]].tolist()) == sorted(expected)
+
+
+def test_element_ends_are_the_first_and_last_valid_points():
+    mask = torch.tensor(
+        [[[True, True, True, False], [False, True, True, True], [False, False, False, False]]]
+    )
+    first, last = element_ends(mask)
+    assert first.tolist() == [[[True, False, False, False], [False, True, False, False], [False] * 4]]
+    assert last.tolist() == [[[False, False, True, False], [False, False, False, True], [False] * 4]]
+
+
+def test_nearest_ends_match_brute_force_over_other_elements_endpoints():
+    pos, mask = _scene(seed=3, n=5, p=6)
+    index, ok = nearest_other(pos, mask, k=2, ends=3)
+    assert index.shape[-1] == 2 + 3
+    b, n, p, _ = pos.shape
+    first, last = element_ends(mask)
+    flat, is_end = pos.reshape(b, n * p, 2), (first | last).reshape(b, n * p)
+    element = torch.arange(n).repeat_interleave(p)
+    for bi in range(b):
+        for i in torch.nonzero(mask.reshape(b, -1)[bi]).flatten().tolist():
+            other = [j for j in range(n * p) if is_end[bi, j] and element[j] != element[i]]
+            expected = sorted(other, key=lambda j: float((flat[bi, j] - flat[bi, i]).norm()))[:3]
+            assert sorted(index[bi, i, 2:][ok[bi, i, 2:]].tolist()) == sorted(expected)
+
+
+def test_an_end_beyond_the_k_nearest_points_is_read_with_ends():
+    # element 0 ends at x = 3; element 1 runs beside it and ends there too; element 2 starts 4 ahead
+    pos = torch.zeros(1, 3, 4, 2)
+    pos[0, 0, :, 0] = torch.arange(4.0)
+    pos[0, 1, :, 0], pos[0, 1, :, 1] = torch.arange(4.0) * 4 - 9, 1.0
+    pos[0, 2, :, 0] = torch.arange(4.0) + 7.0
+    mask = torch.ones(1, 3, 4, dtype=torch.bool)
+    h = torch.randn(1, 3, 4, 16)
+    moved = pos.clone()
+    moved[0, 2, :, 0] += 1.0  # the next element starts further ahead
+    for ends, reads in ((0, False), (2, True)):
+        torch.manual_seed(0)
+        layer = NeighbourGeometry(16, 4, k=1, scale=0.5, ends=ends).eval()
+        a, b = layer(h, layer.edges(pos, mask, None)), layer(h, layer.edges(moved, mask, None))
+        assert torch.allclose(a[0, 0, -1], b[0, 0, -1]) is not reads
+
+
+def test_an_end_and_a_middle_point_read_differently():
+    pos = torch.zeros(1, 2, 3, 2)
+    pos[0, 0, :, 0] = torch.arange(3.0)
+    pos[0, 1, :, 0], pos[0, 1, :, 1] = torch.arange(3.0) - 1.0, 1.0  # its middle point beside 0's start
+    mask = torch.ones(1, 2, 3, dtype=torch.bool)
+    layer = _layer(k=1, num_classes=0)
+    h = torch.zeros(1, 2, 3, 16)
+    out = layer(h, layer.edges(pos, mask, None))
+    shifted = pos.clone()
+    shifted[0, 1, :, 0] += 1.0  # the same relative geometry, but the neighbour is now an end
+    out_shifted = layer(h, layer.edges(shifted, mask, None))
+    # point 0 of element 0 sees (0, 1) both times: element 1's middle point, then its start
+    assert not torch.allclose(out[0, 0, 0], out_shifted[0, 0, 0])
 
 
 def test_nearest_other_with_one_element_has_no_neighbour():
@@ -107,7 +169,12 @@ def test_a_neighbours_class_matters():
 
 @pytest.mark.parametrize(
     ("kwargs", "match"),
-    [(dict(k=0), "k must be"), (dict(scale=0.0), "scale must be"), (dict(num_heads=5), "divisible")],
+    [
+        (dict(k=0), "k must be"),
+        (dict(scale=0.0), "scale must be"),
+        (dict(num_heads=5), "divisible"),
+        (dict(ends=-1), "ends must be"),
+    ],
 )
 def test_bad_arguments_name_themselves(kwargs, match):
     args = dict(dim=16, num_heads=4, k=3, scale=1.0) | kwargs
@@ -137,6 +204,8 @@ def test_each_core_puts_the_layer_on_its_path(kind):
         (dict(neighbours=-1), "neighbours must be >= 0"),
         (dict(neighbour_scale=0.0), "neighbour_scale must be > 0"),
         (dict(neighbours=4, latent_dim=1), "latent_dim >= 2"),
+        (dict(neighbours=4, neighbour_ends=-1), "neighbour_ends must be >= 0"),
+        (dict(neighbour_ends=2), "neighbour_ends needs neighbours"),
     ],
 )
 def test_bad_neighbour_configs_name_the_field(kwargs, match):
