@@ -8,6 +8,10 @@ ceiling of any method that can undo X and only X. "offset and truncation alone" 
 method that undoes everything a single element shows (its rotation, bend and jitter) but cannot
 tell where the element should lie or end.
 
+It then counts where the ground-truth ends lie (:func:`~mapdiffusion.bench.map_data.end_kinds`): on
+the crop border, joined to another element's end, or free. An end of the first two kinds is fixed by
+the rest of the map, so its truncation is visible to a refiner that reads the other elements.
+
     python benchmarks/map_error_budget.py --data ../shared/data --out runs/map
 
 A few seconds on two cores after bench-map has cached the patches of ``--out``.
@@ -21,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mapdiffusion.bench.map_data import build_patch_set
-from mapdiffusion.data import discover_scenes, split_scenes
+from mapdiffusion.bench.map_data import build_patch_set, end_kinds
+from mapdiffusion.data import ElementClass, discover_scenes, split_scenes
 from mapdiffusion.evaluation.metrics import summarize_errors
 from mapdiffusion.evaluation.online_errors import OnlineErrorConfig, simulate_online_map
 
@@ -67,8 +71,26 @@ def main() -> None:
             f"{r['condition']:32s} {r['l2_m']:7.3f} {dl2:+6.1f}% {r['chamfer_m']:10.3f} {dch:+6.1f}%"
             f" {r['heading_deg']:10.2f}"
         )
+    kinds = end_kinds(train.gt, train.mask)
+    ends = []
+    print(f"\n{'ground-truth ends':24s} {'ends':>6s} {'on border':>10s} {'joined':>8s} {'free':>6s}")
+    for c in ElementClass:
+        k = kinds[train.classes == c]
+        k = k[k >= 0]
+        if len(k):
+            share = [float((k == v).mean()) for v in range(3)]
+            ends.append(
+                {
+                    "class": c.name.lower(),
+                    "ends": len(k),
+                    "border": share[0],
+                    "joined": share[1],
+                    "free": share[2],
+                }
+            )
+            print(f"{c.name.lower():24s} {len(k):6d} {share[0]:10.1%} {share[1]:8.1%} {share[2]:6.1%}")
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "error_budget.json").write_text(json.dumps({"rows": rows}, indent=2))
+    (args.out / "error_budget.json").write_text(json.dumps({"rows": rows, "ends": ends}, indent=2))
 
 
 if __name__ == "__main__":

@@ -101,6 +101,41 @@ def agent_polylines(tokens, mask, vehicles_only: bool = False):
     return hist[..., :2] * AGENT_SCALE, (hist[..., 2] > 0.5) & keep[..., None]
 
 
+def end_kinds(
+    gt: np.ndarray,
+    mask: np.ndarray,
+    crop: PatchConfig | None = None,
+    join_m: float = 0.5,
+    border_m: float = 0.05,
+) -> np.ndarray:
+    """Where each end of each open ground-truth element lies: 0 on the crop border, 1 joined to an
+    end of another element (within ``join_m``), 2 free (neither). Closed rings and padding get -1.
+
+    An end on the border or joined to another is fixed by the rest of the map: an online map
+    that cuts it short leaves a gap there, which a refiner that reads other elements' ends can see.
+
+    Shapes:
+        gt ``(B, N, P, 2)`` m, mask ``(B, N)`` → ``(B, N, 2)`` int (start, end).
+    """
+    crop = crop or PatchConfig()
+    (x0, x1), (y0, y1) = crop.x_range, crop.y_range
+    ends = gt[:, :, [0, -1]]  # (B, N, 2, 2)
+    ring = np.linalg.norm(gt[:, :, 0] - gt[:, :, -1], axis=-1) < 1e-6
+    open_ = mask & ~ring
+    x, y = ends[..., 0], ends[..., 1]
+    border = (np.minimum(np.abs(x - x0), np.abs(x - x1)) < border_m) | (
+        np.minimum(np.abs(y - y0), np.abs(y - y1)) < border_m
+    )
+    b, n = mask.shape
+    flat = ends.reshape(b, 2 * n, 2)
+    dist = np.linalg.norm(flat[:, :, None] - flat[:, None], axis=-1)  # (B, 2N, 2N)
+    element = np.repeat(np.arange(n), 2)
+    other = (element[:, None] != element[None, :])[None] & np.repeat(open_, 2, axis=1)[:, None, :]
+    joined = (np.where(other, dist, np.inf).min(-1) < join_m).reshape(b, n, 2)
+    kind = np.where(border, 0, np.where(joined, 1, 2))
+    return np.where(open_[..., None], kind, -1)
+
+
 def build_patch_set(
     refs: list[SceneRef],
     cache_dir: str | Path,

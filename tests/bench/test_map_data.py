@@ -8,6 +8,7 @@ from mapdiffusion.bench.map_data import (
     PatchSet,
     agent_polylines,
     agent_tokens,
+    end_kinds,
     simulate,
     training_draws,
 )
@@ -115,3 +116,17 @@ def test_training_draws_hold_the_share_of_clean_maps_asked_for():
     assert 0.35 < clean_share(0.5) - base < 0.65
     with pytest.raises(ValueError, match="clean_fraction"):
         training_draws(patches, 1, clean_fraction=0.9)
+
+
+def test_end_kinds_tell_border_joined_and_free_ends_apart():
+    line = lambda a, b: np.linspace(a, b, 5)  # noqa: E731
+    gt = np.zeros((1, 5, 5, 2), np.float32)
+    gt[0, 0] = line((-30.0, 0.0), (0.0, 0.0))  # starts on the crop border, ends where 1 starts
+    gt[0, 1] = line((0.3, 0.0), (10.0, 5.0))
+    gt[0, 2] = line((5.0, -5.0), (8.0, -5.0))  # free at both ends
+    ring = np.array([[1.0, 1.0], [2.0, 1.0], [2.0, 2.0], [1.0, 2.0], [1.0, 1.0]])
+    gt[0, 3] = ring + np.array([-1.0, -1.0])  # a crossing whose corner touches 0's end: never a join
+    mask = np.array([[True, True, True, True, False]])
+    kinds = end_kinds(gt, mask)
+    assert kinds.tolist() == [[[0, 1], [1, 2], [2, 2], [-1, -1], [-1, -1]]]
+    assert end_kinds(gt, mask, join_m=0.2)[0, :2].tolist() == [[0, 2], [2, 2]]
