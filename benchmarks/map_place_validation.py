@@ -63,8 +63,12 @@ def main() -> None:
     parser.add_argument("--steps", nargs="+", type=int, default=[600])
     parser.add_argument("--neighbours", nargs="+", type=int, default=[0])
     parser.add_argument("--core", default="unet1d", choices=["unet1d", "transformer"])
+    parser.add_argument("--ends", nargs="+", type=int, default=[0], help="nearest endpoints per point")
     parser.add_argument("--tracks", action="store_true", help="neighbour layers also read agent tracks")
     parser.add_argument("--rotate", type=float, default=0.0, help="rotation augmentation (deg)")
+    parser.add_argument("--seed", type=int, default=BenchConfig.seed, help="training draws, weights, batches")
+    parser.add_argument("--lr", type=float, default=BenchConfig.lr, help="peak learning rate")
+    parser.add_argument("--draws", type=int, default=BenchConfig.num_draws, help="online maps per patch")
     parser.add_argument("--clean", type=float, default=0.1, help="share of clean training draws")
     args = parser.parse_args()
     cfg = BenchConfig()
@@ -76,7 +80,7 @@ def main() -> None:
     train = build_patch_set([r for r in refs if r.name not in args.hold_out], cache, seed=cfg.seed)
     val = build_patch_set([r for r in refs if r.name in args.hold_out], cache, seed=cfg.seed)
     t_trunc, _ = choose_t_trunc(train, cfg.seed)
-    online, joint = training_draws(train, cfg.num_draws, seed=cfg.seed, clean_fraction=args.clean)
+    online, joint = training_draws(train, args.draws, seed=args.seed, clean_fraction=args.clean)
     sims = {c: simulate(val, *c, seed=500 + i, false_positive_rate=0.0) for i, c in enumerate(CONDITIONS)}
     n = val.gt.shape[1]
 
@@ -94,12 +98,16 @@ def main() -> None:
 
     rows = [scored("identity", lambda sim: sim.online)]
     for steps in args.steps:
-        for k in args.neighbours:
+        for k, ends in [(k, e) for k in args.neighbours for e in args.ends if k or not e]:
             name = f"{args.core}/steps={steps}/neighbours={k}" + ("+tracks" if args.tracks and k else "")
+            name += f"/ends={ends}" if ends else ""
             name += f"/rotate={args.rotate:g}" if args.rotate else ""
             name += f"/clean={args.clean:g}" if args.clean != 0.1 else ""
-            method = mm.LearnedMethod(name, args.core, neighbours=k, tracks=args.tracks and k > 0)
-            torch.manual_seed(cfg.seed)  # the initial weights, as bench-map seeds them
+            name += f"/draws={args.draws}" if args.draws != cfg.num_draws else ""
+            name += f"/lr={args.lr:g}" if args.lr != cfg.lr else ""
+            name += f"/seed={args.seed}" if args.seed != cfg.seed else ""
+            method = mm.LearnedMethod(name, args.core, neighbours=k, tracks=args.tracks and k > 0, ends=ends)
+            torch.manual_seed(args.seed)  # the initial weights, as bench-map seeds them
             model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth)
             start = time.perf_counter()
             mm.train_model(
@@ -110,8 +118,8 @@ def main() -> None:
                 joint,
                 steps,
                 cfg.batch_size,
-                cfg.lr,
-                cfg.seed,
+                args.lr,
+                args.seed,
                 deterministic_fraction=cfg.deterministic_fraction,
                 rotation_deg=args.rotate,
             )
