@@ -42,6 +42,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", required=True, help="output folder (results.json, refined.png, patch cache)")
     p.add_argument("--quick", action="store_true", help="a small budget (about 3 minutes)")
+    p.add_argument(
+        "--quality",
+        action="store_true",
+        help="one neighbour-layer refiner trained 6x longer, and its regression twin (about 35 minutes)",
+    )
     p.set_defaults(func=_bench_map)
     p = sub.add_parser(
         "bench-predict",

@@ -48,9 +48,18 @@ METHODS = (
 )
 
 
+QUALITY_METHODS = (mm.LearnedMethod("transformer+neighbours", "transformer", neighbours=8),)
+"""The refiner of the quality run: the Transformer reading its 8 nearest points on other elements."""
+
+
 @dataclass(frozen=True)
 class BenchConfig:
-    """Budget of a run on 2 cores: ``quick()`` under 2 minutes, the default about 10 (limit: 3 and 15)."""
+    """Budget of a run on 2 cores: ``quick()`` under 2 minutes, the default about 10 (limit: 3 and 15).
+
+    ``quality()`` is no part of that budget: one refiner with the neighbour layer, trained 6× longer
+    on 8 error draws per patch (chosen on place-held-out validation,
+    ``benchmarks/map_place_validation.py``), with its regression twin; about 35 minutes.
+    """
 
     train_steps: int = 600
     ablation_steps: int = 600
@@ -67,6 +76,7 @@ class BenchConfig:
     # validation L2 (training patches, fresh errors), never on the test split
     deterministic_fraction: float = 0.5
     seed: int = 0
+    methods: tuple[mm.LearnedMethod, ...] = METHODS
 
     @classmethod
     def quick(cls) -> BenchConfig:
@@ -81,6 +91,10 @@ class BenchConfig:
             num_samples=4,
             tune_patches=16,
         )
+
+    @classmethod
+    def quality(cls) -> BenchConfig:
+        return cls(train_steps=3600, ablation_steps=3600, num_draws=8, methods=QUALITY_METHODS)
 
 
 def _progress():
@@ -210,7 +224,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         log.info("baseline %s tuned on train: %s = %g", b.value, res.parameter, res.best_value)
 
     models, progress = {}, _progress()
-    for method in METHODS:
+    for method in cfg.methods:
         model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth)
         mm.train_model(
             model,
@@ -305,7 +319,9 @@ def _figure(path: Path, patches: PatchSet, model, method, seed: int) -> None:
 
 
 def main(args) -> None:
-    cfg = BenchConfig.quick() if args.quick else BenchConfig()
+    if args.quick and getattr(args, "quality", False):
+        raise SystemExit("bench-map: --quick and --quality are exclusive")
+    cfg = BenchConfig.quick() if args.quick else BenchConfig.quality() if args.quality else BenchConfig()
     result = run(Path(args.data), Path(args.out), Path(args.test_data) if args.test_data else None, cfg)
     print(
         f"t_trunc = {result['t_trunc']}, best learned method (validation): {result['best_method']}, "

@@ -106,6 +106,8 @@ def train_model(
     ``deterministic_fraction`` goes to :meth:`~mapdiffusion.MapDiffusion.loss` (ignored by the
     regression ablation, which always trains the deterministic start).
     """
+    if steps < 3:
+        raise ValueError(f"steps must be >= 3 (the warm-up and the decay of the schedule), got {steps}")
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     b = len(patches)
@@ -115,7 +117,8 @@ def train_model(
     amask_all = torch.as_tensor(patches.agent_mask)
     online_all, joint_all = torch.as_tensor(online), torch.as_tensor(joint)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.05)
+    warmup = max(0.05, 2.0 / steps)  # at least two warm-up steps: a shorter warm-up divides by zero
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=warmup)
     model.train()
     losses = []
     bar = progress(range(steps), desc=f"train {method.name}", leave=False) if progress else range(steps)

@@ -74,11 +74,11 @@ def format_table(rows: list[dict], split: str = "test") -> str:
     """The main table (severity 1, all components) and the do-no-harm table."""
     rows = [r for r in rows if r["split"] == split and "spearman" not in r]
     main = [r for r in rows if r["severity"] == 1.0 and r["component"] == "all"]
-    head = f"{'method':<32}{'start':<15}{'steps':>6}{'L2 m':>8}{'Chamfer m':>11}{'heading°':>10}{'mAP':>7}"
+    head = f"{'method':<36}{'start':<15}{'steps':>6}{'L2 m':>8}{'Chamfer m':>11}{'heading°':>10}{'mAP':>7}"
     out = [f"[{split}] severity 1, all components", head, "-" * len(head)]
     for r in main:
         out.append(
-            f"{r['method']:<32}{r['start'] or '—':<15}{_fmt(r['steps'], 'd'):>6}{_fmt(r['l2_m']):>8}"
+            f"{r['method']:<36}{r['start'] or '—':<15}{_fmt(r['steps'], 'd'):>6}{_fmt(r['l2_m']):>8}"
             f"{_fmt(r['chamfer_m']):>11}{_fmt(r['heading_deg'], '.2f'):>10}{_fmt(r['ap']):>7}"
         )
     conditions = []
@@ -93,9 +93,9 @@ def format_table(rows: list[dict], split: str = "test") -> str:
             methods.append(key)
     out += ["", f"[{split}] per-point L2 (m) by condition (deterministic start, 1 step)"]
     names = [f"{s:g}/{c}" for s, c in conditions]
-    out.append(f"{'method':<32}" + "".join(f"{n:>15}" for n in names))
+    out.append(f"{'method':<36}" + "".join(f"{n:>15}" for n in names))
     lookup = {(r["method"], r["start"], r["steps"], r["severity"], r["component"]): r for r in rows}
     for m in methods:
         cells = [lookup.get((*m, s, c)) for s, c in conditions]
-        out.append(f"{m[0]:<32}" + "".join(f"{_fmt(c['l2_m'] if c else None):>15}" for c in cells))
+        out.append(f"{m[0]:<36}" + "".join(f"{_fmt(c['l2_m'] if c else None):>15}" for c in cells))
     return "\n".join(out)

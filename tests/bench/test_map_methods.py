@@ -2,11 +2,15 @@ import dataclasses
 import math
 
 import numpy as np
+import pytest
 import torch
 
+from mapdiffusion.bench import map_bench
 from mapdiffusion.bench import map_methods as mm
+from mapdiffusion.bench.map_bench import METHODS, BenchConfig
 from mapdiffusion.bench.map_data import AGENT_DIM, HISTORY_STEPS, PatchSet
 from mapdiffusion.bench.map_methods import _rotate
+from mapdiffusion.cli import build_parser
 from mapdiffusion.synthetic import synthetic_batch
 
 
@@ -66,3 +70,30 @@ def test_a_tracks_refiner_reads_the_vehicles_tracks_and_only_theirs():
     pedestrian_moved = mm.refine_set(model, method, _shifted(patches, 1, 0.1), *args)
     assert not np.allclose(vehicle_moved, base)
     np.testing.assert_array_equal(pedestrian_moved, base)
+
+
+def test_the_quality_run_trains_a_neighbour_refiner_longer_and_excludes_quick():
+    default, quality = BenchConfig(), BenchConfig.quality()
+    assert default.methods == METHODS and all(m.neighbours == 0 for m in default.methods)
+    assert [m.neighbours for m in quality.methods] == [8]
+    assert quality.train_steps == quality.ablation_steps > default.train_steps
+    assert quality.num_draws > default.num_draws
+    args = build_parser().parse_args(["bench-map", "--data", "d", "--out", "o", "--quick", "--quality"])
+    with pytest.raises(SystemExit, match="exclusive"):
+        map_bench.main(args)
+
+
+@pytest.mark.parametrize("steps", [3, 20])
+def test_short_schedules_train(steps):
+    patches = _patches_with_agents()
+    method = mm.LearnedMethod("t", "transformer")
+    model = mm.build_model(method, 5, 16, 1)
+    online, joint = patches.gt + 0.3, patches.mask
+    losses = mm.train_model(model, method, patches, online, joint, steps=steps, batch_size=2)
+    assert len(losses) == steps and np.isfinite(losses).all()
+
+
+def test_train_model_names_a_too_short_schedule():
+    method = mm.LearnedMethod("t", "transformer")
+    with pytest.raises(ValueError, match="steps must be >= 3"):
+        mm.train_model(None, method, None, None, None, steps=2)
