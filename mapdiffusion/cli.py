@@ -45,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--quality",
         action="store_true",
-        help="one neighbour-layer refiner trained 6x longer, and its regression twin (about 35 minutes)",
+        help="one neighbour-layer refiner trained 6x longer, and its regression twin (about 25 minutes)",
     )
     p.set_defaults(func=_bench_map)
     p = sub.add_parser(

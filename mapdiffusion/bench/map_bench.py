@@ -58,7 +58,7 @@ class BenchConfig:
 
     ``quality()`` is no part of that budget: one refiner with the neighbour layer, trained 6× longer
     on 8 error draws per patch (chosen on place-held-out validation,
-    ``benchmarks/map_place_validation.py``), with its regression twin; about 35 minutes.
+    ``benchmarks/map_place_validation.py``), with its regression twin; about 25 minutes.
     """
 
     train_steps: int = 600
