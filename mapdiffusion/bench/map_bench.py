@@ -319,7 +319,7 @@ def _figure(path: Path, patches: PatchSet, model, method, seed: int) -> None:
 
 
 def main(args) -> None:
-    if args.quick and getattr(args, "quality", False):
+    if args.quick and args.quality:
         raise SystemExit("bench-map: --quick and --quality are exclusive")
     cfg = BenchConfig.quick() if args.quick else BenchConfig.quality() if args.quality else BenchConfig()
     result = run(Path(args.data), Path(args.out), Path(args.test_data) if args.test_data else None, cfg)
