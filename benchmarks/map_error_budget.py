@@ -14,7 +14,7 @@ the rest of the map, so its truncation is visible to a refiner that reads the ot
 
     python benchmarks/map_error_budget.py --data ../shared/data --out runs/map
 
-A few seconds on two cores after bench-map has cached the patches of ``--out``.
+About 3 minutes on two cores (the 39 simulations; 2 s to read the patches bench-map cached in ``--out``).
 """
 
 from __future__ import annotations

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from mapdiffusion.data import PatchConfig, PoseSampler, SceneRef, cached_patches, stack_patches
+from mapdiffusion.evaluation import is_closed
 from mapdiffusion.evaluation.online_errors import OnlineErrorConfig, simulate_online_map
 from mapdiffusion.geometry import to_local
 
@@ -120,7 +121,7 @@ def end_kinds(
     crop = crop or PatchConfig()
     (x0, x1), (y0, y1) = crop.x_range, crop.y_range
     ends = gt[:, :, [0, -1]]  # (B, N, 2, 2)
-    ring = np.linalg.norm(gt[:, :, 0] - gt[:, :, -1], axis=-1) < 1e-6
+    ring = np.array([is_closed(e) for e in gt.reshape(-1, *gt.shape[2:])]).reshape(mask.shape)
     open_ = mask & ~ring
     x, y = ends[..., 0], ends[..., 1]
     border = (np.minimum(np.abs(x - x0), np.abs(x - x1)) < border_m) | (
