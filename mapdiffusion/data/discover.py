@@ -7,10 +7,12 @@ Layout (folders may hold any number of logs; sub-folders such as split names are
     <root>/av2/forecasting/<scenario id>/{scenario_*.parquet, log_map_archive_*.json}
     <root>/nuscenes*/sd_*.pkl             (ScenarioNet scenarios)
     <root>/commonroad*/*.xml
+    <root>/womd*/*.json.gz, *.json        (Waymo Open Motion, GPUDrive / Nocturne JSON)
 
 Names are stable and short: ``av2-sensor:7fab2350`` and ``av2-forecasting:0a1e6f0a`` (the first
-8 characters of the id, or the whole id where two ids share them), ``nuscenes:0061`` and
-``commonroad:USA_US101-3_3_T-1``.
+8 characters of the id, or the whole id where two ids share them), ``nuscenes:0061``,
+``commonroad:USA_US101-3_3_T-1`` and ``womd:tfrecord-00000-of-00150_238786b3cccc4a0e`` (the file
+name without ``.json.gz`` / ``.json``).
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ class SourceKind(str, enum.Enum):
     AV2_FORECASTING = "av2-forecasting"
     NUSCENES = "nuscenes"
     COMMONROAD = "commonroad"
+    WOMD = "womd"
 
 
 @dataclass(frozen=True)
@@ -44,7 +47,7 @@ class SceneRef:
     Args:
         name: the stable scene name.
         kind: the source format.
-        path: the log/scenario folder (av2) or the file (nuScenes, CommonRoad).
+        path: the log/scenario folder (av2) or the file (nuScenes, CommonRoad, WOMD).
         files: every file the reader opens, for cache keys.
     """
 
@@ -56,6 +59,10 @@ class SceneRef:
     @property
     def full_id(self) -> str:
         """``<kind>:<full folder or file name>``, e.g. ``av2-sensor:7fab2350-7eaf-...``."""
+        if self.kind == SourceKind.WOMD:
+            from mapdiffusion.data.womd import scene_name
+
+            return scene_name(self.path)
         return f"{self.kind.value}:{self.path.name if self.path.is_dir() else self.path.stem}"
 
     def load(self) -> Scene:
@@ -72,6 +79,10 @@ class SceneRef:
             from mapdiffusion.data.nuscenes import read_scenarionet
 
             return read_scenarionet(self.path, name=self.name)
+        if self.kind == SourceKind.WOMD:
+            from mapdiffusion.data.womd import read_womd
+
+            return read_womd(self.path, name=self.name)
         from mapdiffusion.data.commonroad import read_commonroad
 
         return read_commonroad(self.path, name=self.name)
@@ -136,6 +147,7 @@ def discover_scenes(root: str | Path) -> list[SceneRef]:
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"data root {root} is not a folder")
+    from mapdiffusion.data import womd
     from mapdiffusion.data.nuscenes import scene_name
 
     refs = _av2_sensor(root) + _av2_forecasting(root)
@@ -145,6 +157,9 @@ def discover_scenes(root: str | Path) -> list[SceneRef]:
         refs += [
             SceneRef(f"commonroad:{p.stem}", SourceKind.COMMONROAD, p, (p,)) for p in _find(folder, "*.xml")
         ]
+    for folder in sorted(root.glob("womd*")):
+        files = sorted(_find(folder, "*.json.gz") + _find(folder, "*.json"))
+        refs += [SceneRef(womd.scene_name(p), SourceKind.WOMD, p, (p,)) for p in files]
     repeated = [n for n, c in Counter(r.name for r in refs).items() if c > 1]
     if repeated:
         raise ValueError(f"scene names are not unique under {root}: {repeated}")

@@ -1,15 +1,18 @@
 """The one schema every reader produces: map polylines, agent tracks, and a scene that pairs them.
 
-Readers for Argoverse 2, nuScenes (ScenarioNet) and CommonRoad all return these types, so the
-patch extraction and everything downstream never sees a dataset-specific layout. Coordinates are
-metres in the frame named by ``frame`` (for example ``"av2:city:PIT"``); a map and the tracks of
-one scene always share that frame.
+Readers for Argoverse 2, nuScenes (ScenarioNet), CommonRoad and the Waymo Open Motion JSON all
+return these types, so the patch extraction and everything downstream never sees a
+dataset-specific layout. Coordinates are metres in the frame named by ``frame`` (for example
+``"av2:city:PIT"``); a map and the tracks of one scene always share that frame. A scene may also
+carry per-step traffic-light states (:class:`TrafficLights`) and reader facts
+(``Scene.attributes``).
 """
 
 from __future__ import annotations
 
 import enum
-from collections.abc import Sequence
+import operator
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,6 +44,25 @@ class AgentType(enum.IntEnum):
     """Objects that do not move by themselves: cones, bollards, barriers, signs."""
     OTHER = 6
     """Anything else (animals, strollers, unknown)."""
+
+
+class SignalState(enum.IntEnum):
+    """States of a traffic signal controlling one lane (the Waymo Open Motion vocabulary)."""
+
+    UNKNOWN = 0
+    """Not observed at this step, or observed in an unknown state."""
+    STOP = 1
+    """A solid red light."""
+    CAUTION = 2
+    """A solid yellow light."""
+    GO = 3
+    """A solid green light."""
+    ARROW_STOP = 4
+    """A red arrow."""
+    ARROW_CAUTION = 5
+    """A yellow arrow."""
+    ARROW_GO = 6
+    """A green arrow."""
 
 
 VEHICLE_TYPES: tuple[AgentType, ...] = (AgentType.VEHICLE, AgentType.BUS, AgentType.MOTORCYCLIST)
@@ -133,9 +155,13 @@ class Tracks:
         track_ids: ``A`` unique track identifiers.
         frame: name of the coordinate frame, the same as the map's.
         ego: index of the ego (recording) vehicle, or None when the data has none.
+        to_predict: indices along A of the tracks the dataset asks to predict (WOMD's
+            ``tracks_to_predict``); empty when the data names none. Stored as a tuple of ints.
 
     Raises:
-        ValueError: an array has the wrong shape or dtype, ids repeat, or ``ego`` is out of range.
+        ValueError: an array has the wrong shape or dtype, ids repeat, or ``ego`` or an entry of
+            ``to_predict`` is out of range (or ``to_predict`` repeats an index).
+        TypeError: an entry of ``to_predict`` is not an integer.
     """
 
     timestamps: np.ndarray
@@ -148,6 +174,7 @@ class Tracks:
     track_ids: Sequence[str]
     frame: str
     ego: int | None = None
+    to_predict: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         timestamps = np.asarray(self.timestamps, dtype=np.float64)
@@ -191,6 +218,15 @@ class Tracks:
             raise ValueError("track_ids must be unique")
         if self.ego is not None and not 0 <= int(self.ego) < num_agents:
             raise ValueError(f"ego must be None or an index in [0, {num_agents}), got {self.ego}")
+        try:
+            to_predict = tuple(operator.index(i) for i in self.to_predict)
+        except TypeError:
+            raise TypeError(f"to_predict must hold integer track indices, got {self.to_predict!r}") from None
+        out_of_range = [i for i in to_predict if not 0 <= i < num_agents]
+        if out_of_range:
+            raise ValueError(f"to_predict must hold indices in [0, {num_agents}), got {out_of_range}")
+        if len(set(to_predict)) != len(to_predict):
+            raise ValueError(f"to_predict must not repeat an index, got {to_predict}")
         valid = arrays["valid"]
         for name, value in (("position", position), ("heading", arrays["heading"])):
             if not np.isfinite(value[valid]).all():
@@ -204,6 +240,7 @@ class Tracks:
         object.__setattr__(self, "size", size)
         object.__setattr__(self, "track_ids", ids)
         object.__setattr__(self, "ego", None if self.ego is None else int(self.ego))
+        object.__setattr__(self, "to_predict", to_predict)
 
     @property
     def num_agents(self) -> int:
@@ -233,6 +270,59 @@ class Tracks:
 
 
 @dataclass(frozen=True)
+class TrafficLights:
+    """Per-step states of the traffic signals that control lanes, on the tracks' time axis.
+
+    Args:
+        lane_ids: ``L`` unique ids of the controlled lanes (the map's ``element_ids`` where the
+            reader keeps the lanes).
+        state: ``(L, T)`` :class:`SignalState` values; ``UNKNOWN`` where not observed.
+        stop_point: ``(L, 2)`` where each lane's traffic must stop (m), in the scene's frame.
+
+    Raises:
+        ValueError: an array has the wrong shape, a state is not a :class:`SignalState`, a stop
+            point is not finite, or lane ids repeat.
+    """
+
+    lane_ids: Sequence[str]
+    state: np.ndarray
+    stop_point: np.ndarray
+
+    def __post_init__(self) -> None:
+        ids = tuple(str(i) for i in self.lane_ids)
+        if len(set(ids)) != len(ids):
+            raise ValueError("lane_ids must be unique")
+        num_lanes = len(ids)
+        state = np.asarray(self.state)
+        if state.ndim != 2 or state.shape[0] != num_lanes:
+            raise ValueError(f"state must have shape ({num_lanes}, T), got {state.shape}")
+        if state.size and not np.issubdtype(state.dtype, np.integer):
+            raise ValueError(f"state must be an integer array of SignalState values, got dtype {state.dtype}")
+        state = state.astype(np.int64)
+        known = {int(s) for s in SignalState}
+        if not set(np.unique(state).tolist()) <= known:
+            raise ValueError(
+                f"state must hold SignalState values {sorted(known)}, got {sorted(set(state.ravel().tolist()) - known)}"
+            )
+        stop_point = np.asarray(self.stop_point, dtype=np.float64)
+        if stop_point.shape != (num_lanes, 2):
+            raise ValueError(f"stop_point must have shape ({num_lanes}, 2), got {stop_point.shape}")
+        if not np.isfinite(stop_point).all():
+            raise ValueError("stop_point contains NaN or infinite coordinates")
+        object.__setattr__(self, "lane_ids", ids)
+        object.__setattr__(self, "state", state)
+        object.__setattr__(self, "stop_point", stop_point)
+
+    def __len__(self) -> int:
+        return len(self.lane_ids)
+
+    @property
+    def num_steps(self) -> int:
+        """T, the number of time steps."""
+        return self.state.shape[1]
+
+
+@dataclass(frozen=True)
 class Scene:
     """A map and the tracks recorded on it, under one name.
 
@@ -240,14 +330,23 @@ class Scene:
         map: the vectorised map.
         tracks: the agents' trajectories, in the map's frame.
         name: a stable name such as ``"av2-sensor:7fab2350"``.
+        traffic_lights: per-step signal states on the tracks' time axis, or None when the data
+            has none.
+        attributes: facts the reader found about the file, such as ``{"heading_unit": "deg"}``;
+            stored as a plain ``dict`` copy.
 
     Raises:
-        ValueError: the map and the tracks are in different frames.
+        ValueError: the map and the tracks are in different frames, or the traffic lights have
+            another number of steps than the tracks.
+        TypeError: ``traffic_lights`` is not a :class:`TrafficLights`, or ``attributes`` is not a
+            mapping of strings to strings.
     """
 
     map: MapData
     tracks: Tracks
     name: str
+    traffic_lights: TrafficLights | None = None
+    attributes: Mapping[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.map.frame != self.tracks.frame:
@@ -255,3 +354,22 @@ class Scene:
                 f"map and tracks must share a frame: map.frame={self.map.frame!r}, "
                 f"tracks.frame={self.tracks.frame!r}"
             )
+        if self.traffic_lights is not None:
+            if not isinstance(self.traffic_lights, TrafficLights):
+                raise TypeError(
+                    f"traffic_lights must be a TrafficLights or None, got {type(self.traffic_lights).__name__}"
+                )
+            if self.traffic_lights.num_steps != self.tracks.num_steps:
+                raise ValueError(
+                    f"traffic_lights must have the tracks' {self.tracks.num_steps} steps, "
+                    f"got {self.traffic_lights.num_steps}"
+                )
+        if not isinstance(self.attributes, Mapping):
+            raise TypeError(
+                f"attributes must be a mapping of str to str, got {type(self.attributes).__name__}"
+            )
+        attributes = dict(self.attributes)
+        wrong = {k: v for k, v in attributes.items() if not (isinstance(k, str) and isinstance(v, str))}
+        if wrong:
+            raise TypeError(f"attributes must map str to str, got {wrong!r}")
+        object.__setattr__(self, "attributes", attributes)

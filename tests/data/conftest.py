@@ -7,12 +7,21 @@ The synthetic world is a straight two-lane road along +x in a "city" frame:
   (y = 3.5) DASHED_WHITE, B's left boundary (y = 7) has mark type NONE;
 * two drivable areas [0, 100] x [0, 7] and [100, 200] x [0, 7] sharing the edge x = 100;
 * one crossing between x = 50 and x = 54.
+
+The Waymo Open Motion JSON writer (:func:`womd_dict`) puts the same road, with more agents, in
+either generation of the GPUDrive / Nocturne layout: ``"new"`` (``scenario_id``, ``metadata``,
+object ids, headings in radians, traffic lights) or ``"old"`` (none of those, headings in
+unwrapped degrees).
 """
 
 from __future__ import annotations
 
+import copy
+import gzip
 import json
+import math
 import pickle
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -358,6 +367,130 @@ def write_commonroad(path: Path, version: str = "2020a") -> Path:
     return path
 
 
+WOMD_STEPS = 91
+WOMD_FILLER = -10000.0
+WOMD_AGENTS = {
+    # name: (type, start (m), velocity (m/s), heading (rad), valid steps, filler at invalid steps)
+    "ego": ("vehicle", (10.0, 1.75), (10.0, 0.0), 0.0, range(0, 91), WOMD_FILLER),
+    "oncoming": ("vehicle", (190.0, 5.25), (-8.0, 0.0), math.pi, range(5, 91), WOMD_FILLER),
+    "crossing": ("vehicle", (60.0, -40.0), (0.0, 6.0), math.pi / 2, range(0, 60), 0.0),
+    "walker": ("pedestrian", (52.0, -1.0), (0.0, 1.4), math.pi / 2, range(10, 50), 0.0),
+    "cyclist": ("cyclist", (30.0, 0.5), (4.8, -3.0), math.atan2(-3.0, 4.8), range(0, 91), WOMD_FILLER),
+    "thing": ("unset", (80.0, 8.0), (0.0, 0.0), 1.0, range(0, 91), WOMD_FILLER),
+}
+"""The synthetic WOMD agents, in object order; every one moves in a straight line."""
+WOMD_DEG_OFFSETS = {"oncoming": 360.0, "crossing": -360.0, "cyclist": 360.0}
+"""Turns (deg) the old writer adds to an agent's heading: its degrees are not wrapped."""
+WOMD_LIGHTS = {
+    # lane id: (state per listed step, listed steps, stop point)
+    "100": (["stop"] * 20 + ["go"] * 30 + ["caution"] * 10, list(range(60)), (95.0, 1.75)),
+    "200": (["arrow_stop", "arrow_caution", "arrow_go", "unknown", "go"], [0, 1, 2, 45, 90], (98.0, 5.25)),
+}
+
+
+def _womd_points(xy, z: float | None = 0.0) -> list[dict]:
+    if z is None:
+        return [{"x": float(x), "y": float(y)} for x, y in xy]
+    return [{"x": float(x), "y": float(y), "z": float(z)} for x, y in xy]
+
+
+def womd_agent_arrays(name: str) -> dict[str, np.ndarray]:
+    """The true ``(T, 2)`` position and velocity, ``(T,)`` heading (rad) and valid of an agent."""
+    _, start, vel, heading, steps, _ = WOMD_AGENTS[name]
+    t = np.arange(WOMD_STEPS) * 0.1
+    valid = np.isin(np.arange(WOMD_STEPS), list(steps))
+    position = np.asarray(start) + t[:, None] * np.asarray(vel)
+    return {
+        "position": np.where(valid[:, None], position, 0.0),
+        "velocity": np.where(valid[:, None], np.broadcast_to(vel, (WOMD_STEPS, 2)), 0.0),
+        "heading": np.where(valid, heading, 0.0),
+        "valid": valid,
+    }
+
+
+def womd_dict(generation: str = "new") -> dict:
+    """A WOMD scene in GPUDrive / Nocturne JSON on the synthetic road.
+
+    Args:
+        generation: ``"new"`` (``scenario_id``, ``metadata`` with the ego and two tracks to
+            predict, object ids, heights, radians, two traffic lights) or ``"old"`` (no
+            ``scenario_id``, ``metadata``, ids, heights or ``z``, unwrapped degrees, no lights).
+    """
+    assert generation in ("new", "old")
+    new = generation == "new"
+    objects = []
+    for k, name in enumerate(WOMD_AGENTS):
+        kind, _, _, heading, _, filler = WOMD_AGENTS[name]
+        true = womd_agent_arrays(name)
+        valid = true["valid"]
+        position = np.where(valid[:, None], true["position"], filler)
+        velocity = np.where(valid[:, None], true["velocity"], filler)
+        value = heading if new else math.degrees(heading) + WOMD_DEG_OFFSETS.get(name, 0.0)
+        obj = {
+            "position": _womd_points(position, 1.5 if new else None),
+            "width": 2.0,
+            "length": 4.5 + k,
+            "heading": np.where(valid, value, filler).tolist(),
+            "velocity": _womd_points(velocity, None),
+            "valid": valid.tolist(),
+            "goalPosition": {"x": float(position[-1, 0]), "y": float(position[-1, 1]), "z": 0.0},
+            "type": kind,
+        }
+        if new:
+            obj.update(height=1.5, id=1000 + k, mark_as_expert=False)
+        objects.append(obj)
+    xs = np.linspace(0.0, 200.0, 41)
+    roads = [
+        {"geometry": _womd_points([(x, 1.75) for x in xs]), "type": "lane", "id": 100},
+        {"geometry": _womd_points([(x, 5.25) for x in xs[::-1]]), "type": "lane", "id": 200},
+        {"geometry": _womd_points([(0, 3.5), (200, 3.5)]), "type": "road_line", "id": 300},
+        {"geometry": _womd_points([(0, 0), (200, 0)]), "type": "road_edge", "id": 400},
+        {"geometry": _womd_points([(0, 7), (200, 7)]), "type": "road_edge", "id": 401},
+        {"geometry": _womd_points([(50, 0), (54, 0), (54, 7), (50, 7)]), "type": "crosswalk", "id": 500},
+        {
+            "geometry": _womd_points([(120, 0), (124, 0), (124, 7), (120, 7), (120, 0)]),
+            "type": "crosswalk",
+            "id": 501,
+        },
+        {"geometry": _womd_points([(70, 0), (72, -5), (68, -5)]), "type": "driveway", "id": 600},
+        {"geometry": _womd_points([(90, 0), (90, 3.5)]), "type": "speed_bump", "id": 700},
+        {"geometry": _womd_points([(95, 0)]), "type": "stop_sign", "id": 800},
+        {"geometry": _womd_points([(10, 10)]), "type": "lane", "id": 900},  # one point: dropped
+        {"geometry": _womd_points([(0, 9), (1, 9), (0, 9)]), "type": "crosswalk", "id": 901},  # 2 distinct
+    ]
+    if not new:
+        for road in roads:
+            del road["id"]
+    data = {"name": "synthetic.json", "objects": objects, "roads": roads, "tl_states": {}}
+    if new:
+        data["scenario_id"] = "feedc0ffee123456"
+        data["metadata"] = {
+            "sdc_track_index": 0,
+            "tracks_to_predict": [{"track_index": 1, "difficulty": 1}, {"track_index": 4, "difficulty": 2}],
+            "objects_of_interest": [],
+        }
+        data["tl_states"] = {
+            lane: {
+                "state": states,
+                "x": [stop[0] + 0.01 * (i % 3 - 1) for i in range(len(steps))],
+                "y": [stop[1]] * len(steps),
+                "z": [0.0] * len(steps),
+                "time_index": steps,
+            }
+            for lane, (states, steps, stop) in WOMD_LIGHTS.items()
+        }
+    return copy.deepcopy(data)
+
+
+def write_womd(path: Path, data: dict | None = None) -> Path:
+    """Write a WOMD scene dict (:func:`womd_dict` by default) as ``.json.gz`` or ``.json`` by suffix."""
+    data = womd_dict() if data is None else data
+    path.parent.mkdir(parents=True, exist_ok=True)
+    raw = json.dumps(data).encode()
+    path.write_bytes(gzip.compress(raw) if path.name.endswith(".gz") else raw)
+    return path
+
+
 @pytest.fixture
 def synthetic_root(tmp_path: Path) -> Path:
     """A data root with the layout of shared/data holding one synthetic scene of each kind."""
@@ -366,16 +499,36 @@ def synthetic_root(tmp_path: Path) -> Path:
     write_av2_forecasting(root / "av2" / "forecasting" / "22222222-aaaa-bbbb-cccc-000000000002")
     write_scenarionet(root / "nuscenes_mini" / "sd_nuscenes_v1.0-mini_scene-9999.pkl")
     write_commonroad(root / "commonroad_ngsim" / "SYN-1_1_T-1.xml")
+    write_womd(root / "womd" / "tfrecord-00000-of-00001_feedc0ffee123456.json.gz")
     return root
 
 
+class LazyScenes(Mapping):
+    """Scenes by name, each loaded on first access and kept (the WOMD folder alone holds 219)."""
+
+    def __init__(self, refs) -> None:
+        self._refs = {ref.name: ref for ref in refs}
+        self._loaded: dict = {}
+
+    def __getitem__(self, name: str):
+        if name not in self._loaded:
+            self._loaded[name] = self._refs[name].load()
+        return self._loaded[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._refs)
+
+    def __len__(self) -> int:
+        return len(self._refs)
+
+
 @pytest.fixture(scope="session")
-def real_scenes(shared_data: Path) -> dict:
-    """Every scene of the real data folder, loaded once per session, by name."""
+def real_scenes(shared_data: Path) -> Mapping:
+    """Every scene of the real data folder by name, each loaded once per session when first used."""
     pytest.importorskip("pyarrow")
     from mapdiffusion.data import discover_scenes
 
-    return {ref.name: ref.load() for ref in discover_scenes(shared_data)}
+    return LazyScenes(discover_scenes(shared_data))
 
 
 @pytest.fixture(scope="session")
@@ -390,6 +543,13 @@ def synth():
         scenarionet_dict=scenarionet_dict,
         write_scenarionet=write_scenarionet,
         write_commonroad=write_commonroad,
+        womd_dict=womd_dict,
+        womd_agent_arrays=womd_agent_arrays,
+        write_womd=write_womd,
+        WOMD_AGENTS=WOMD_AGENTS,
+        WOMD_LIGHTS=WOMD_LIGHTS,
+        WOMD_STEPS=WOMD_STEPS,
+        WOMD_FILLER=WOMD_FILLER,
         yaw_quaternion=yaw_quaternion,
         EGO_YAW=EGO_YAW,
         EGO_START=EGO_START,

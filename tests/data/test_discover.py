@@ -17,6 +17,7 @@ def test_synthetic_root_lists_and_loads_every_kind(synthetic_root):
         "av2-sensor:11111111",
         "commonroad:SYN-1_1_T-1",
         "nuscenes:9999",
+        "womd:tfrecord-00000-of-00001_feedc0ffee123456",
     ]
     assert {r.kind for r in refs} == set(SourceKind)
     assert all(f.exists() for r in refs for f in r.files)
@@ -42,15 +43,37 @@ def test_incomplete_logs_are_skipped_and_lookups_are_strict(synthetic_root, capl
     assert "33333333" not in " ".join(r.name for r in refs) and "skipping" in caplog.text
     assert find_scene(refs, "nuscenes:99").name == "nuscenes:9999"
     assert find_scene(refs, "av2-sensor:11111111-aaaa").name == "av2-sensor:11111111"  # full id
-    with pytest.raises(KeyError, match="4 scenes match"):
+    with pytest.raises(KeyError, match="5 scenes match"):
         find_scene(refs, "")
     with pytest.raises(FileNotFoundError):
         discover_scenes(synthetic_root / "missing")
 
 
+def test_womd_files_are_found_in_subfolders_as_json_or_json_gz(synthetic_root, synth):
+    folder = synthetic_root / "womd_extra" / "validation"
+    synth.write_womd(folder / "tfrecord-00009-of-00150_77.json", synth.womd_dict("old"))
+    refs = [r for r in discover_scenes(synthetic_root) if r.kind == SourceKind.WOMD]
+    assert [r.name for r in refs] == [
+        "womd:tfrecord-00000-of-00001_feedc0ffee123456",
+        "womd:tfrecord-00009-of-00150_77",
+    ]
+    assert [r.full_id for r in refs] == [r.name for r in refs]  # no ".json" left in the id
+    assert refs[1].files == (folder / "tfrecord-00009-of-00150_77.json",)
+    scene = find_scene(refs, "womd:tfrecord-00009").load()
+    assert scene.name == "womd:tfrecord-00009-of-00150_77" and scene.attributes["heading_unit"] == "deg"
+    # the same scene twice (gzipped and not) is refused
+    synth.write_womd(folder / "tfrecord-00009-of-00150_77.json.gz", synth.womd_dict("old"))
+    with pytest.raises(ValueError, match="not unique"):
+        discover_scenes(synthetic_root)
+
+
 @pytest.mark.realdata
 def test_real_layout_names(shared_data):
-    names = [r.name for r in discover_scenes(shared_data)]
+    refs = discover_scenes(shared_data)
+    womd = [r.name for r in refs if r.kind == SourceKind.WOMD]
+    files = sorted((shared_data / "womd").glob("*.json.gz"))
+    assert womd == sorted(f"womd:{p.name.removesuffix('.json.gz')}" for p in files) and len(womd) == 219
+    names = [r.name for r in refs if r.kind != SourceKind.WOMD]
     assert names == [
         "av2-forecasting:0a1e6f0a",
         "av2-sensor:7fab2350",
