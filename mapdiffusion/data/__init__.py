@@ -1,5 +1,5 @@
-"""Data: readers for real maps and tracks (Argoverse 2, nuScenes/ScenarioNet, CommonRoad) into one
-schema, and ego-centric map patches in the online-mapping convention.
+"""Data: readers for real maps and tracks (Argoverse 2, nuScenes/ScenarioNet, CommonRoad, Waymo Open
+Motion JSON) into one schema, and ego-centric map patches in the online-mapping convention.
 
 Importing this package is cheap: pyarrow (for Argoverse 2 tables) is loaded on first use.
 """
@@ -33,8 +33,18 @@ from mapdiffusion.data.patches import (
     stack_patches,
 )
 from mapdiffusion.data.sampling import Pose, PoseSampler, patches_at, sample_patches
-from mapdiffusion.data.schema import VEHICLE_TYPES, AgentType, ElementClass, MapData, Scene, Tracks
-from mapdiffusion.data.splits import BENCHMARK_SPLIT, Split, split_of, split_scenes
+from mapdiffusion.data.schema import (
+    VEHICLE_TYPES,
+    AgentType,
+    ElementClass,
+    MapData,
+    Scene,
+    SignalState,
+    Tracks,
+    TrafficLights,
+)
+from mapdiffusion.data.splits import BENCHMARK_SPLIT, Split, split_of, split_scenes, womd_split
+from mapdiffusion.data.womd import WomdFormatError, heading_unit, read_womd
 
 __all__ = [
     "AgentType",
@@ -53,16 +63,20 @@ __all__ = [
     "RestrictedUnpickler",
     "Scene",
     "SceneRef",
+    "SignalState",
     "SourceKind",
     "Split",
     "Tracks",
+    "TrafficLights",
     "VEHICLE_TYPES",
+    "WomdFormatError",
     "cached_patches",
     "discover_scenes",
     "extract_patch",
     "extract_patches",
     "find_scene",
     "from_layout",
+    "heading_unit",
     "load_patches",
     "load_scenes",
     "patches_at",
@@ -73,6 +87,7 @@ __all__ = [
     "read_av2_sensor_tracks",
     "read_commonroad",
     "read_scenarionet",
+    "read_womd",
     "restricted_load",
     "sample_patches",
     "save_patches",
@@ -80,4 +95,5 @@ __all__ = [
     "split_scenes",
     "stack_patches",
     "to_layout",
+    "womd_split",
 ]

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from mapdiffusion.data.discover import SceneRef, SourceKind
-from mapdiffusion.data.splits import BENCHMARK_SPLIT, Split, split_of, split_scenes
+from mapdiffusion.data.splits import BENCHMARK_SPLIT, Split, split_of, split_scenes, womd_split
 
 
 def _ref(name, kind, stem):
@@ -58,4 +58,42 @@ def test_real_split_is_complete(shared_data):
     from mapdiffusion.data.discover import discover_scenes
 
     refs = discover_scenes(shared_data)
-    assert len(split_scenes(refs, "train")) == 5 and len(split_scenes(refs, "test")) == 4
+    assert len(split_scenes(refs, "train", womd=False)) == 5
+    assert len(split_scenes(refs, "test", womd=False)) == 4
+
+
+WOMD = [_ref(f"womd:tfrecord-{i:05d}-of-00150_{i}", SourceKind.NUSCENES, f"w{i}") for i in range(200)]
+
+
+def test_womd_scenes_split_by_id_into_train_val_test():
+    refs = REFS + WOMD
+    parts = {s: [r.name for r in split_scenes(refs, s)] for s in Split}
+    womd = {s: [n for n in names if n.startswith("womd:")] for s, names in parts.items()}
+    # every WOMD scene in exactly one split, about 70 / 10 / 20 %
+    assert sorted(sum(womd.values(), [])) == sorted(r.name for r in WOMD)
+    assert 110 <= len(womd[Split.TRAIN]) <= 170 and 8 <= len(womd[Split.VAL]) <= 35
+    assert 20 <= len(womd[Split.TEST]) <= 60
+    # the places keep their split and come first; validation has no place
+    assert parts[Split.TRAIN][:5] == list(BENCHMARK_SPLIT[Split.TRAIN])
+    assert parts[Split.VAL] == womd[Split.VAL]
+    # the rule depends on the scene alone, not on which other scenes are present
+    alone = [split_of(r) for r in WOMD]
+    assert alone == [womd_split(r.name) for r in WOMD]
+    assert [r.name for r in split_scenes(WOMD[::-1], "test", strict=False)] == womd[Split.TEST]
+    assert split_scenes(refs, "train", womd=False) == split_scenes(REFS, "train")
+
+
+def test_womd_split_names_its_argument():
+    with pytest.raises(ValueError, match="womd:<id>"):
+        womd_split("nuscenes:0061")
+
+
+@pytest.mark.realdata
+def test_real_womd_split_counts(shared_data):
+    from mapdiffusion.data.discover import discover_scenes
+
+    refs = [r for r in discover_scenes(shared_data) if r.name.startswith("womd:")]
+    if not refs:
+        pytest.skip("no WOMD scenes under the data folder")
+    counts = {s: len(split_scenes(refs, s, strict=False)) for s in Split}
+    assert counts == {Split.TRAIN: 150, Split.VAL: 29, Split.TEST: 40}
