@@ -13,6 +13,10 @@ from collections.abc import Sequence
 import torch
 
 _DEFAULT_CHUNK_PAIRS = 1 << 22
+_GROUP_PAIRS = 1 << 13
+"""Consecutive examples share one block only while it stays this small: a block spanning several
+examples also computes every cross-example pair, which is wasted work (measured on 32 map graphs of
+52 polygons: 0.33 s per radius graph with one block for all, 0.026 s with blocks of 8192 pairs)."""
 _REDUCTIONS = ("sum", "mean", "max", "min")
 _FLOWS = ("source_to_target", "target_to_source")
 
@@ -117,7 +121,8 @@ def radius(
     r2 = r * r
     rows, cols = [], []
     x, y = x.detach(), y.detach()  # indices only: no autograd graph over the pair blocks
-    for y_start, y_end, x_start, x_end in _chunks(ptr_x, ptr_y, max(1, max_chunk_pairs // width)):
+    blocks = _chunks(ptr_x, ptr_y, max(1, max_chunk_pairs // width), min(_GROUP_PAIRS, max_chunk_pairs))
+    for y_start, y_end, x_start, x_end in blocks:
         y_c, x_c = y[y_start:y_end], x[x_start:x_end]
         dist2 = (y_c.unsqueeze(1) - x_c.unsqueeze(0)).pow(2).sum(-1)
         hit = (dist2 < r2) & (batch_y[y_start:y_end].unsqueeze(1) == batch_x[x_start:x_end])
@@ -137,19 +142,23 @@ def radius(
     return torch.stack([row, col], dim=0)
 
 
-def _chunks(ptr_x: list[int], ptr_y: list[int], max_pairs: int) -> list[tuple[int, int, int, int]]:
+def _chunks(
+    ptr_x: list[int], ptr_y: list[int], max_pairs: int, group_pairs: int | None = None
+) -> list[tuple[int, int, int, int]]:
     """Split sorted-by-example queries into ``(y_start, y_end, x_start, x_end)`` blocks.
 
     Consecutive examples are grouped while the block's ``queries x candidates`` stays within
-    ``max_pairs``; an example too large on its own is split along its queries.
+    ``group_pairs`` (``max_pairs`` when None); an example larger than ``max_pairs`` on its own is
+    split along its queries.
     """
+    group_pairs = max_pairs if group_pairs is None else min(group_pairs, max_pairs)
     blocks: list[tuple[int, int, int, int]] = []
     group: list[int] | None = None  # [y_start, y_end, x_start, x_end]
     for b in range(len(ptr_y) - 1):
         ys, ye, xs, xe = ptr_y[b], ptr_y[b + 1], ptr_x[b], ptr_x[b + 1]
         if ys == ye or xs == xe:
             continue
-        if group is not None and (ye - group[0]) * (xe - group[2]) <= max_pairs:
+        if group is not None and (ye - group[0]) * (xe - group[2]) <= group_pairs:
             group[1], group[3] = ye, xe
             continue
         if group is not None:
