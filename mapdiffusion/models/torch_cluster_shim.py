@@ -7,6 +7,7 @@ modules (``from torch_cluster import radius, radius_graph`` then resolves to
 
 from __future__ import annotations
 
+import importlib.machinery
 import importlib.util
 import sys
 from types import ModuleType
@@ -42,6 +43,9 @@ def install_torch_cluster_shim(replace: bool = False) -> ModuleType:
     shim.radius_graph = graph.radius_graph  # type: ignore[attr-defined]
     shim.__all__ = ["radius", "radius_graph"]  # type: ignore[attr-defined]
     setattr(shim, _MARKER, True)
+    # a module in sys.modules without a spec makes importlib.util.find_spec raise ValueError, and
+    # torch_geometric calls find_spec("torch_cluster") on import: give the stand-in one
+    shim.__spec__ = importlib.machinery.ModuleSpec(MODULE_NAME, loader=None)
     sys.modules[MODULE_NAME] = shim
     return shim
 

@@ -52,3 +52,26 @@ def test_a_real_module_wins_unless_replaced(clean_modules, monkeypatch):
     assert shim_mod.uninstall_torch_cluster_shim() is False and sys.modules["torch_cluster"] is real
     replaced = shim_mod.install_torch_cluster_shim(replace=True)
     assert shim_mod.is_shim(replaced) and sys.modules["torch_cluster"] is replaced
+
+
+@pytest.mark.parametrize("shim_first", [True, False], ids=["shim-then-pyg", "pyg-then-shim"])
+def test_the_shim_works_before_and_after_torch_geometric_is_imported(shim_first):
+    """In a fresh interpreter, in the documented order (shim, then QCNet's imports) and the other."""
+    import subprocess
+    import sys
+
+    install = "from mapdiffusion.models import install_torch_cluster_shim; install_torch_cluster_shim()"
+    pyg = "import torch_geometric, torch_geometric.typing"
+    lines = [install, pyg] if shim_first else [pyg, install]
+    code = "\n".join(
+        [
+            *lines,
+            "import importlib.util, torch",
+            "from torch_cluster import radius_graph",
+            "assert importlib.util.find_spec('torch_cluster') is not None",
+            "edges = radius_graph(torch.tensor([[0.0, 0.0], [1.0, 0.0], [5.0, 0.0]]), 2.0)",
+            "assert edges.tolist() == [[1, 0], [0, 1]], edges",
+        ]
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
