@@ -59,7 +59,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True, help="folder of bench-map's patch cache")
     parser.add_argument("--seeds", type=int, default=3)
     args = parser.parse_args()
-    train = build_patch_set(split_scenes(discover_scenes(args.data), "train"), args.out / "cache", seed=0)
+    train = build_patch_set(
+        split_scenes(discover_scenes(args.data), "train", womd=False), args.out / "cache", seed=0
+    )
     rows = error_budget(train.gt, train.mask, tuple(range(args.seeds)))
     full = rows[0]
     print(f"severity-1 online maps of {len(train)} training patches, mean over {args.seeds} seeds")

@@ -72,7 +72,7 @@ def main() -> None:
     parser.add_argument("--clean", type=float, default=0.1, help="share of clean training draws")
     args = parser.parse_args()
     cfg = BenchConfig()
-    refs = split_scenes(discover_scenes(args.data), "train")
+    refs = split_scenes(discover_scenes(args.data), "train", womd=False)
     unknown = set(args.hold_out) - {r.name for r in refs}
     if unknown:
         raise SystemExit(f"--hold-out names no training scene: {sorted(unknown)}")

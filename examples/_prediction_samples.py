@@ -35,7 +35,7 @@ def real_samples(root: Path, split: str, poses_per_scene: int, seed: int) -> lis
         max_per_scene=poses_per_scene,
     )
     out = []
-    for ref in split_scenes(discover_scenes(root), split, strict=False):
+    for ref in split_scenes(discover_scenes(root), split, strict=False, womd=False):
         s = scene_samples(ref.load(), config, seed=seed)
         for i in range(0 if s is None else len(s)):
             keep = s.gt_mask[i]

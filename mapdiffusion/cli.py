@@ -57,7 +57,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--test-data", default=None, help="another root of the same layout, scored as split 'extra'"
     )
     p.add_argument("--out", required=True, help="output folder (results.json, prediction.png, sample cache)")
-    p.add_argument("--quick", action="store_true", help="a small budget (about 1 minute)")
+    p.add_argument("--quick", action="store_true", help="a small budget (at most 5 minutes)")
+    p.add_argument(
+        "--validate",
+        action="store_true",
+        help="score the WOMD validation scenes instead of the test split (for choosing settings)",
+    )
     p.set_defaults(func=_bench_predict)
     return parser
 

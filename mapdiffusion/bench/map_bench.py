@@ -201,14 +201,17 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
     refs = discover_scenes(data)
     log.info("train scenes:")
     train = build_patch_set(
-        split_scenes(refs, "train"),
+        split_scenes(refs, "train", womd=False),  # the named places: the budget was set on them
         cache,
         max_patches_per_scene=cfg.max_train_patches_per_scene,
         seed=cfg.seed,
     )
     log.info("test scenes:")
     test = build_patch_set(
-        split_scenes(refs, "test"), cache, max_patches_per_scene=cfg.max_test_patches_per_scene, seed=cfg.seed
+        split_scenes(refs, "test", womd=False),
+        cache,
+        max_patches_per_scene=cfg.max_test_patches_per_scene,
+        seed=cfg.seed,
     )
     t_trunc, rms = choose_t_trunc(train, cfg.seed)
     log.info("t_trunc = %d (training online maps' RMS latent error %.4f at severity 1)", t_trunc, rms)

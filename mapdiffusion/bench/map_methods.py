@@ -84,6 +84,23 @@ def _rotate(gt, online, agents, angle: float):
     return gt @ rot.T, online @ rot.T, torch.cat([xy, agents[..., 3 * HISTORY_STEPS :]], dim=-1)
 
 
+def _check_steps(steps: int) -> None:
+    if steps < 3:
+        raise ValueError(f"steps must be >= 3 (the warm-up and the decay of the schedule), got {steps}")
+
+
+def one_cycle(opt: torch.optim.Optimizer, lr: float, steps: int) -> torch.optim.lr_scheduler.OneCycleLR:
+    """The benchmarks' one-cycle schedule: a warm-up of 5 % of ``steps`` but at least two steps.
+
+    Raises:
+        ValueError: ``steps < 3`` (a shorter warm-up divides by zero inside ``OneCycleLR``).
+    """
+    _check_steps(steps)
+    return torch.optim.lr_scheduler.OneCycleLR(
+        opt, max_lr=lr, total_steps=steps, pct_start=max(0.05, 2.0 / steps)
+    )
+
+
 def train_model(
     model: MapDiffusion,
     method: LearnedMethod,
@@ -106,8 +123,7 @@ def train_model(
     ``deterministic_fraction`` goes to :meth:`~mapdiffusion.MapDiffusion.loss` (ignored by the
     regression ablation, which always trains the deterministic start).
     """
-    if steps < 3:
-        raise ValueError(f"steps must be >= 3 (the warm-up and the decay of the schedule), got {steps}")
+    _check_steps(steps)
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     b = len(patches)
@@ -117,8 +133,7 @@ def train_model(
     amask_all = torch.as_tensor(patches.agent_mask)
     online_all, joint_all = torch.as_tensor(online), torch.as_tensor(joint)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
-    warmup = max(0.05, 2.0 / steps)  # at least two warm-up steps: a shorter warm-up divides by zero
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=warmup)
+    sched = one_cycle(opt, lr, steps)
     model.train()
     losses = []
     bar = progress(range(steps), desc=f"train {method.name}", leave=False) if progress else range(steps)

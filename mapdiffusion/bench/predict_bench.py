@@ -27,8 +27,15 @@ import numpy as np
 
 from mapdiffusion.bench import predict_methods as pm
 from mapdiffusion.bench.predict_data import build_prediction_set
-from mapdiffusion.data import PatchConfig, PoseSampler, discover_scenes, split_scenes
-from mapdiffusion.data.prediction import PredictionConfig
+from mapdiffusion.data import (
+    VEHICLE_TYPES,
+    AgentType,
+    PatchConfig,
+    PoseSampler,
+    discover_scenes,
+    split_scenes,
+)
+from mapdiffusion.data.prediction import PredictionConfig, turning
 from mapdiffusion.evaluation.prediction_metrics import METRICS
 
 log = logging.getLogger(__name__)
@@ -36,6 +43,7 @@ log = logging.getLogger(__name__)
 
 def _quick_variants() -> tuple[pm.Variant, ...]:
     return (
+        pm.Variant("qcnet", "none"),
         pm.Variant("qcnet", "gt"),
         pm.Variant("qcnet", "online"),
         pm.Variant("qcnet", "online+diffusion", "pt2pl", "transformer"),
@@ -45,27 +53,61 @@ def _quick_variants() -> tuple[pm.Variant, ...]:
     )
 
 
+AGENT_TYPES = (*VEHICLE_TYPES, AgentType.CYCLIST)
+"""Agents a sample is taken of: every moving vehicle, bus, motorcyclist and cyclist."""
+
+
 @dataclass(frozen=True)
 class PredictBenchConfig:
-    """Budget of a run on 2 cores: ``quick()`` about 1 minute, the default about 43 (limit: 5 and 60)."""
+    """Budget of a run on 2 cores (docs/benchmarks.md gives the measured times).
+
+    Args:
+        seeds: one trained model per variant, horizon and seed.
+        train: how every variant is trained.
+        stride: steps between the windows of a track (5 = 0.5 s).
+        num_points: P, points per map element.
+        horizons: future lengths (s) at 10 Hz; each has its own samples and models.
+        history_s: history length (s).
+        min_speed: an agent is moving when faster than this now (m/s).
+        ahead_m, behind_m, side_m: the map crop around the agent: ``behind_m`` behind,
+            ``ahead_m + 15 m/s · horizon`` ahead (what a fast agent covers), ``side_m`` to each side.
+        max_train_per_scene, max_test_per_scene: a seeded subset of each scene's windows (None: all).
+        eval_split: ``"test"``, or ``"val"`` (the WOMD validation scenes) for choosing settings.
+        variants: the configurations trained.
+    """
 
     seeds: tuple[int, ...] = (0, 1, 2)
     train: pm.TrainSettings = field(default_factory=pm.TrainSettings)
     stride: int = 5
     num_points: int = 11
+    horizons: tuple[float, ...] = (3.0, 6.0)
+    history_s: float = 2.0
+    min_speed: float = 1.0
+    ahead_m: float = 20.0
+    behind_m: float = 20.0
+    side_m: float = 30.0
     max_train_per_scene: int | None = None
-    max_test_per_scene: int | None = 120
+    max_test_per_scene: int | None = None
+    eval_split: str = "test"
     variants: tuple[pm.Variant, ...] = field(default_factory=lambda: tuple(pm.default_variants()))
 
+    def __post_init__(self) -> None:
+        if self.eval_split not in ("test", "val"):
+            raise ValueError(f"eval_split must be 'test' or 'val', got {self.eval_split!r}")
+        if not self.horizons or any(h <= 0 for h in self.horizons):
+            raise ValueError(f"horizons must be positive lengths in s, got {self.horizons}")
+
     @classmethod
-    def quick(cls) -> PredictBenchConfig:
-        return cls(
+    def quick(cls, **overrides) -> PredictBenchConfig:
+        base = dict(
             seeds=(0,),
             train=pm.TrainSettings(steps=150),
-            max_train_per_scene=100,
-            max_test_per_scene=40,
+            horizons=(3.0,),
+            max_train_per_scene=20,
+            max_test_per_scene=10,
             variants=_quick_variants(),
         )
+        return cls(**{**base, **overrides})
 
 
 def _progress():
@@ -76,13 +118,31 @@ def _progress():
     return tqdm
 
 
-def prediction_config(cfg: PredictBenchConfig, max_per_scene: int | None) -> PredictionConfig:
-    """The samples a run takes: agent-centred, P = ``cfg.num_points``, poses every ``cfg.stride`` steps."""
+def prediction_config(
+    cfg: PredictBenchConfig, max_per_scene: int | None, horizon: float | None = None
+) -> PredictionConfig:
+    """The samples a run takes at one horizon (s; the first of ``cfg.horizons`` when None)."""
+    horizon = cfg.horizons[0] if horizon is None else horizon
+    future = int(round(10 * horizon))
     return PredictionConfig(
-        patch=PatchConfig(num_points=cfg.num_points),
-        sampler=PoseSampler(stride=cfg.stride, min_speed=2.0),
+        history_steps=int(round(10 * cfg.history_s)),
+        future_steps=future,
+        min_future=future,
+        patch=PatchConfig(
+            x_range=(-cfg.behind_m, cfg.ahead_m + 15.0 * horizon),
+            y_range=(-cfg.side_m, cfg.side_m),
+            num_points=cfg.num_points,
+        ),
+        sampler=PoseSampler(stride=cfg.stride, min_speed=cfg.min_speed, agent_types=AGENT_TYPES),
         max_per_scene=max_per_scene,
     )
+
+
+def _split_refs(refs, split: str, data: Path):
+    chosen = split_scenes(refs, split, strict=split != "val")
+    if not chosen:
+        raise ValueError(f"data {data}: no scenes of split {split!r}")
+    return chosen
 
 
 def run(data: Path, out: Path, test_data: Path | None = None, cfg: PredictBenchConfig | None = None) -> dict:
@@ -91,58 +151,66 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: PredictBenchC
     cache = out / "cache"
     started = time.perf_counter()
     refs = discover_scenes(data)
-    log.info("train scenes:")
-    train = build_prediction_set(
-        split_scenes(refs, "train"), prediction_config(cfg, cfg.max_train_per_scene), cache, seed=0
-    )
-    evals = {}
-    log.info("test scenes:")
-    evals["test"] = build_prediction_set(
-        split_scenes(refs, "test"), prediction_config(cfg, cfg.max_test_per_scene), cache, seed=10_000
-    )
+    extra_refs = None
     if test_data is not None:
-        log.info("extra scenes (%s):", test_data)
         extra_refs = discover_scenes(test_data) if Path(test_data).is_dir() else []
         if not extra_refs:
             raise ValueError(
                 f"test_data {test_data}: no scenes found (expected the layout of ../shared/data)"
             )
-        evals["extra"] = build_prediction_set(
-            extra_refs, prediction_config(cfg, cfg.max_test_per_scene), cache, seed=20_000
-        )
+    train_refs, eval_refs = _split_refs(refs, "train", data), _split_refs(refs, cfg.eval_split, data)
     settings = cfg.train
-    rows, timing, shown = [], [], None
-    runs = [(v, s) for v in cfg.variants for s in cfg.seeds]
+    rows, timing, counts, online_error, shown = [], [], {}, {}, None
     progress = _progress()
-    bar = progress(runs, desc="bench-predict") if progress else runs
-    for variant, seed in bar:
-        model = pm.build(variant, train, settings, seed)
-        info = pm.train(model, train, settings, seed, progress)
-        timing.append({"name": variant.name, "seed": seed, **info})
-        for split, pset in evals.items():
-            metrics = pm.evaluate(model, pset)
-            rows.append(
-                {
-                    "predictor": variant.predictor,
-                    "map": variant.map,
-                    "stage": variant.stage,
-                    "core": variant.core,
-                    "seed": seed,
-                    **{m: metrics[m] for m in METRICS},
-                    "split": split,
-                }
-            )
-        if shown is None and seed == cfg.seeds[0] and _shows_refined_points(variant):
-            shown = model  # the first such variant draws the figure
-    if shown is not None:
-        _figure(out / "prediction.png", evals["test"], shown)
-    result = {
-        "config": {**asdict(cfg), "variants": [v.name for v in cfg.variants]},
-        "num_samples": {"train": len(train), **{k: len(v) for k, v in evals.items()}},
-        "online_error_m": {
+    for horizon in cfg.horizons:
+        log.info("horizon %.1f s, train scenes:", horizon)
+        train = build_prediction_set(
+            train_refs, prediction_config(cfg, cfg.max_train_per_scene, horizon), cache, seed=0
+        )
+        evals = {}
+        log.info("%s scenes:", cfg.eval_split)
+        test_cfg = prediction_config(cfg, cfg.max_test_per_scene, horizon)
+        evals[cfg.eval_split] = build_prediction_set(eval_refs, test_cfg, cache, seed=10_000)
+        if extra_refs is not None:
+            log.info("extra scenes (%s):", test_data)
+            evals["extra"] = build_prediction_set(extra_refs, test_cfg, cache, seed=20_000)
+        subsets = {k: {"all": np.ones(len(v), bool), "turning": turning(v.samples)} for k, v in evals.items()}
+        counts[str(horizon)] = {
+            "train": len(train),
+            **{k: {name: int(m.sum()) for name, m in sub.items()} for k, sub in subsets.items()},
+        }
+        online_error[str(horizon)] = {
             k: float(np.linalg.norm(v.online - v.samples.gt, axis=-1)[v.online_mask].mean())
             for k, v in {"train": train, **evals}.items()
-        },
+        }
+        runs = [(v, s) for v in cfg.variants for s in cfg.seeds]
+        bar = progress(runs, desc=f"bench-predict {horizon:g} s") if progress else runs
+        for variant, seed in bar:
+            model = pm.build(variant, train, settings, seed)
+            info = pm.train(model, train, settings, seed, progress)
+            timing.append({"name": variant.name, "seed": seed, "horizon": horizon, **info})
+            for split, pset in evals.items():
+                for subset, metrics in pm.evaluate(model, pset, subsets[split]).items():
+                    rows.append(
+                        {
+                            "predictor": variant.predictor,
+                            "map": variant.map,
+                            "stage": variant.stage,
+                            "core": variant.core,
+                            "seed": seed,
+                            **{m: metrics[m] for m in METRICS},
+                            "split": split,
+                            "horizon": horizon,
+                            "subset": subset,
+                        }
+                    )
+            if shown is None and seed == cfg.seeds[0] and _shows_refined_points(variant):
+                shown = model  # the first such variant draws the figure
+                _figure(out / "prediction.png", evals[cfg.eval_split], shown)
+    result = {
+        "config": {**asdict(cfg), "variants": [v.name for v in cfg.variants]},
+        "num_samples": counts,
+        "online_error_m": online_error,
         "seconds": time.perf_counter() - started,
         "timing": timing,
         "rows": rows,
@@ -156,12 +224,25 @@ def _key(row: dict) -> tuple:
     return (row["predictor"], row["map"], row["stage"], row["core"])
 
 
-def summarize(rows: list[dict], split: str) -> list[dict]:
-    """Mean and std over seeds of every configuration, with the change against the online map."""
+def _selected(rows: list[dict], split: str, horizon: float | None, subset: str) -> list[dict]:
+    return [
+        r
+        for r in rows
+        if r["split"] == split
+        and r.get("subset", "all") == subset
+        and (horizon is None or r.get("horizon") == horizon)
+    ]
+
+
+def summarize(rows: list[dict], split: str, horizon: float | None = None, subset: str = "all") -> list[dict]:
+    """Mean and std over seeds of every configuration, with the change against the online map.
+
+    ``change`` (%) and ``gap`` (the share of the online → ground-truth gap recovered, only where
+    the ground truth is better) are given for every refined map.
+    """
     groups: dict[tuple, list[dict]] = {}
-    for r in rows:
-        if r["split"] == split:
-            groups.setdefault(_key(r), []).append(r)
+    for r in _selected(rows, split, horizon, subset):
+        groups.setdefault(_key(r), []).append(r)
     out = []
     for key, rs in groups.items():
         entry = {"key": key, "seeds": len(rs)}
@@ -174,7 +255,7 @@ def summarize(rows: list[dict], split: str) -> list[dict]:
         predictor = e["key"][0]
         online = by_key.get((predictor, "online", "-", "-"))
         gt = by_key.get((predictor, "gt", "-", "-"))
-        if online is None or e["key"][1] != "online+diffusion":
+        if online is None or e["key"][1] not in pm.REFINED:
             continue
         e["change"] = {m: 100 * (e[m][0] - online[m][0]) / online[m][0] for m in METRICS if online[m][0]}
         if gt is not None:  # only where the ground-truth map is better: otherwise there is no gap
@@ -186,14 +267,45 @@ def summarize(rows: list[dict], split: str) -> list[dict]:
     return out
 
 
-def format_table(rows: list[dict], split: str) -> str:
+RELIANCE_METRICS = ("minFDE", "MR")
+
+
+def map_reliance(rows: list[dict], split: str, horizon: float | None = None, subset: str = "all") -> dict:
+    """Does the predictor read the map? Per predictor and metric, the ground-truth map's margin
+    over no map and over the online map, in units of the seed spread of the difference
+    (``sqrt(std_a² + std_b²)``); ``ok`` when both margins exceed 2 on minFDE and on MR.
+    """
+    by_key = {e["key"]: e for e in summarize(rows, split, horizon, subset)}
+    out = {}
+    for predictor in pm.PREDICTORS:
+        gt = by_key.get((predictor, "gt", "-", "-"))
+        if gt is None:
+            continue
+        entry, ok = {}, True
+        for other in ("none", "online"):
+            ref = by_key.get((predictor, other, "-", "-"))
+            if ref is None:
+                ok = False
+                continue
+            for m in RELIANCE_METRICS:
+                spread = float(np.hypot(gt[m][1], ref[m][1]))
+                margin = ref[m][0] - gt[m][0]
+                sigmas = margin / spread if spread > 0 else (np.inf if margin > 0 else -np.inf)
+                entry[f"{m} vs {other}"] = {"margin": margin, "sigmas": float(sigmas)}
+                ok &= bool(sigmas > 2.0)
+        out[predictor] = {**entry, "ok": ok}
+    return out
+
+
+def format_table(rows: list[dict], split: str, horizon: float | None = None, subset: str = "all") -> str:
     """The paper's Table I layout: one line per configuration, mean ± std over seeds."""
-    entries = summarize(rows, split)
+    entries = summarize(rows, split, horizon, subset)
     head = f"{'predictor':10s} {'map':17s} {'stage':6s} {'core':11s}" + "".join(
         f" {m + (' (deg)' if 'H' in m else ' (m)' if m != 'MR' else ''):>17s}" for m in METRICS
     )
+    where = f"[{split}" + (f", {horizon:g} s" if horizon is not None else "") + f", {subset}]"
     lines = [
-        f"[{split}] mean ± std over seeds; Δ% against the online map; gap = share of online→GT gap recovered",
+        f"{where} mean ± std over seeds; Δ% against the online map; gap = share of online→GT gap recovered",
         head,
     ]
     for e in entries:
@@ -206,12 +318,18 @@ def format_table(rows: list[dict], split: str) -> str:
         if "gap" in e:
             gap = "".join(f" {e['gap'][m]:17.2f}" if m in e["gap"] else f" {'—':>17s}" for m in METRICS)
             lines.append(f"{'':10s} {'  gap recovered':17s} {'':6s} {'':11s}{gap}")
+    for predictor, rel in map_reliance(rows, split, horizon, subset).items():
+        cells = ", ".join(
+            f"{k} {v['margin']:+.3f} ({v['sigmas']:+.1f}σ)" for k, v in rel.items() if k != "ok"
+        )
+        verdict = "reads the map" if rel["ok"] else "map reliance NOT shown"
+        lines.append(f"map reliance, {predictor}: {verdict}: ground truth better by {cells}")
     return "\n".join(lines)
 
 
 def _shows_refined_points(variant: pm.Variant) -> bool:
     """Variants whose refinement is a map in metres (QCNet's cart stage, VectorNet's vectors)."""
-    if variant.map != "online+diffusion":
+    if variant.map not in pm.REFINED:
         return False
     return variant.predictor == "vectornet" or variant.stage in ("cart", "all")
 
@@ -266,12 +384,14 @@ def _figure(path: Path, pset, model: pm.Trained) -> None:
 
 
 def main(args) -> None:
-    cfg = PredictBenchConfig.quick() if args.quick else PredictBenchConfig()
+    overrides = {"eval_split": "val"} if getattr(args, "validate", False) else {}
+    cfg = PredictBenchConfig.quick(**overrides) if args.quick else PredictBenchConfig(**overrides)
     result = run(Path(args.data), Path(args.out), Path(args.test_data) if args.test_data else None, cfg)
-    print(
-        f"samples: {result['num_samples']}, online-map error {result['online_error_m']}, {result['seconds']:.0f} s"
-    )
-    print(format_table(result["rows"], "test"))
-    if args.test_data:
-        print(format_table(result["rows"], "extra"))
+    print(f"samples: {result['num_samples']}")
+    print(f"online-map error (m): {result['online_error_m']}, {result['seconds']:.0f} s")
+    splits = [cfg.eval_split] + (["extra"] if args.test_data else [])
+    for horizon in cfg.horizons:
+        for split in splits:
+            for subset in ("all", "turning"):
+                print(format_table(result["rows"], split, horizon, subset) + "\n")
     print(f"wrote {Path(args.out) / 'results.json'} and {Path(args.out) / 'prediction.png'}")

@@ -34,7 +34,8 @@ from mapdiffusion.evaluation.online_errors import OnlineErrorConfig, simulate_on
 log = logging.getLogger(__name__)
 
 NUM_CLASSES = len(ElementClass)
-MAP_SOURCES = ("gt", "online")
+MAP_SOURCES = ("none", "gt", "online")
+"""Map sources a host can be fed: no map (every element slot masked), the ground truth, the online map."""
 
 
 @dataclass
@@ -51,7 +52,9 @@ class PredictionSet:
         return len(self.samples)
 
     def points(self, source: str) -> tuple[np.ndarray, np.ndarray]:
-        """``(points (S, N, P, 2), mask (S, N))`` of one map source."""
+        """``(points (S, N, P, 2), mask (S, N))`` of one map source (``"none"``: nothing valid)."""
+        if source == "none":
+            return self.samples.gt, np.zeros_like(self.samples.gt_mask)
         if source == "gt":
             return self.samples.gt, self.samples.gt_mask
         if source == "online":

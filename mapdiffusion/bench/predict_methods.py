@@ -1,7 +1,9 @@
 """The configurations of the prediction benchmark: build, train jointly, predict.
 
 A :class:`Variant` is one row group of the table: a predictor (``"qcnet"`` or ``"vectornet"``),
-the map it is fed (``"gt"``, ``"online"`` or ``"online+diffusion"``), and for map diffusion the
+the map it is fed (``"none"``: the map input left empty; ``"gt"``; ``"online"``;
+``"online+diffusion"``: the online map refined by map diffusion; ``"online+refiner"``: the same
+refiner trained by the host loss alone, the capacity control), and for a refiner the
 QCNet stage (``"pt2pl"``, ``"pl2pl"``, ``"cart"`` or ``"all"``; ``"-"`` for VectorNet, whose
 adapter refines the map vectors) and the denoiser core. pl2pl refines unordered sets of edge
 descriptors, which have no ordered axis to convolve along, so its refiner is always a
@@ -23,13 +25,16 @@ import numpy as np
 import torch
 from torch import nn
 
+from mapdiffusion.bench.map_methods import one_cycle
 from mapdiffusion.bench.predict_data import NUM_CLASSES, PredictionSet, qcnet_inputs, vectornet_inputs
 from mapdiffusion.evaluation.prediction_metrics import prediction_metrics
 
 log = logging.getLogger(__name__)
 
 PREDICTORS = ("qcnet", "vectornet")
-MAPS = ("gt", "online", "online+diffusion")
+MAPS = ("none", "gt", "online", "online+diffusion", "online+refiner")
+REFINED = ("online+diffusion", "online+refiner")
+"""Maps that pass through a refiner; ``online+refiner`` trains it without its diffusion loss."""
 QCNET_STAGES = ("pt2pl", "pl2pl", "cart", "all")
 
 
@@ -47,7 +52,7 @@ class Variant:
             raise ValueError(f"predictor must be one of {PREDICTORS}, got {self.predictor!r}")
         if self.map not in MAPS:
             raise ValueError(f"map must be one of {MAPS}, got {self.map!r}")
-        if self.map == "online+diffusion":
+        if self.map in REFINED:
             if self.core not in ("unet1d", "transformer"):
                 raise ValueError(
                     f"core must be 'unet1d' or 'transformer' with map diffusion, got {self.core!r}"
@@ -60,12 +65,17 @@ class Variant:
     @property
     def source(self) -> str:
         """The map source the host is fed before any refinement."""
-        return "gt" if self.map == "gt" else "online"
+        return self.map if self.map in ("none", "gt") else "online"
+
+    @property
+    def diffusion_weight_scale(self) -> float:
+        """1 where the refiner learns from its diffusion loss, 0 for the capacity control."""
+        return 0.0 if self.map == "online+refiner" else 1.0
 
     @property
     def name(self) -> str:
         parts = [self.predictor, self.map]
-        if self.map == "online+diffusion":
+        if self.map in REFINED:
             parts += ([self.stage] if self.predictor == "qcnet" else []) + [self.core]
         return ":".join(parts)
 
@@ -74,7 +84,7 @@ def default_variants() -> list[Variant]:
     """Every configuration of the benchmark, baselines first."""
     out = []
     for predictor in PREDICTORS:
-        out += [Variant(predictor, "gt"), Variant(predictor, "online")]
+        out += [Variant(predictor, "none"), Variant(predictor, "gt"), Variant(predictor, "online")]
         for core in ("unet1d", "transformer"):
             if predictor == "vectornet":
                 out.append(Variant(predictor, "online+diffusion", "-", core))
@@ -83,6 +93,8 @@ def default_variants() -> list[Variant]:
                 if stage == "pl2pl" and core == "unet1d":
                     continue
                 out.append(Variant(predictor, "online+diffusion", stage, core))
+    # the capacity control: the first refiner, trained by the host loss alone
+    out.append(Variant("qcnet", "online+refiner", "pt2pl", "unet1d"))
     return out
 
 
@@ -148,7 +160,7 @@ def build(variant: Variant, pset: PredictionSet, settings: TrainSettings, seed: 
             )
         )
         refiner = None
-        if variant.map == "online+diffusion":
+        if variant.map in REFINED:
             stages = STAGES if variant.stage == "all" else (variant.stage,)
             models = {
                 st: default_diffusion(
@@ -175,7 +187,7 @@ def build(variant: Variant, pset: PredictionSet, settings: TrainSettings, seed: 
         )
     )
     refiner = None
-    if variant.map == "online+diffusion":
+    if variant.map in REFINED:
         diffusion = MapDiffusion(
             diffusion_config(NUM_CLASSES, denoiser=DenoiserConfig(kind=variant.core, **refiner_kw))
         )
@@ -195,9 +207,7 @@ def train(
 
     params = list(model.parameters())
     opt = torch.optim.AdamW(params, lr=settings.lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(
-        opt, max_lr=settings.lr, total_steps=settings.steps, pct_start=0.05
-    )
+    sched = one_cycle(opt, settings.lr, settings.steps)
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     s = pset.samples
@@ -213,7 +223,7 @@ def train(
         fmask = torch.as_tensor(s.future_mask[idx])
         host = trajectory_loss(model.predict(inputs), fut, fmask).total
         diff = model.diffusion_loss(inputs, gt_rows, gen)
-        loss = host + settings.diffusion_weight * diff
+        loss = host + settings.diffusion_weight * model.variant.diffusion_weight_scale * diff
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 5.0)
@@ -242,12 +252,26 @@ def predict(model: Trained, pset: PredictionSet, batch_size: int = 64) -> np.nda
     return np.concatenate(out)
 
 
-def evaluate(model: Trained, pset: PredictionSet) -> dict[str, float]:
-    """The metrics of :func:`~mapdiffusion.evaluation.prediction_metrics.prediction_metrics`."""
+def evaluate(
+    model: Trained, pset: PredictionSet, subsets: dict[str, np.ndarray] | None = None
+) -> dict[str, float] | dict[str, dict[str, float]]:
+    """The metrics of :func:`~mapdiffusion.evaluation.prediction_metrics.prediction_metrics`.
+
+    Args:
+        subsets: named boolean masks ``(S,)`` of the samples; when given, the metrics of each
+            subset (one prediction pass serves all of them), keyed by name.
+    """
     s = pset.samples
-    return prediction_metrics(
-        torch.as_tensor(predict(model, pset)),
-        torch.as_tensor(s.future),
-        torch.as_tensor(s.future_mask),
-        torch.as_tensor(s.future_heading),
-    )
+    modes = torch.as_tensor(predict(model, pset))
+    tensors = [torch.as_tensor(a) for a in (s.future, s.future_mask, s.future_heading)]
+    if subsets is None:
+        return prediction_metrics(modes, *tensors)
+    out = {}
+    for name, keep in subsets.items():
+        keep = torch.as_tensor(np.asarray(keep, bool))
+        if keep.shape != (len(pset),):
+            raise ValueError(
+                f"subsets[{name!r}] must be a bool mask of shape ({len(pset)},), got {tuple(keep.shape)}"
+            )
+        out[name] = prediction_metrics(modes[keep], *(t[keep] for t in tensors))
+    return out

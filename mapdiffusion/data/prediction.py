@@ -90,6 +90,27 @@ class PredictionSamples:
         return PredictionSamples(**{k: getattr(self, k)[index] for k in self.__dataclass_fields__})
 
 
+TURN_DEG = 30.0
+"""A sample turns when its heading changes by at least this much over its ground-truth future (deg)."""
+
+
+def turning(samples: PredictionSamples, min_turn_deg: float = TURN_DEG) -> np.ndarray:
+    """``(S,)`` True for the samples whose ground-truth future turns.
+
+    The turning subset is defined from the future alone: the agent's heading at its last valid
+    future step differs from its heading now (0 in the agent's frame) by at least
+    ``min_turn_deg``, wrapped to [0°, 180°]. Lane changes and gentle curves stay below 30°; turns
+    at intersections, U-turns and sharp curves are above it. Samples without a valid future step
+    are not turning.
+    """
+    mask = samples.future_mask
+    if mask.shape[1] == 0:
+        return np.zeros(len(samples), bool)
+    last = np.where(mask, np.arange(mask.shape[1]), -1).max(1)
+    final = np.take_along_axis(samples.future_heading, np.maximum(last, 0)[:, None], 1)[:, 0]
+    return (last >= 0) & (np.abs(_wrap(final)) >= np.deg2rad(min_turn_deg))
+
+
 def _wrap(angle: np.ndarray) -> np.ndarray:
     return (angle + np.pi) % (2 * np.pi) - np.pi
 

@@ -25,6 +25,8 @@ ROW_KEYS = {
     "minAHE",
     "minFHE",
     "split",
+    "horizon",
+    "subset",
 }
 
 
@@ -56,7 +58,8 @@ def _toy_set(num=6, n=3, p=5, hist=4, fut=6, seed=0) -> PredictionSet:
 
 def test_default_variants_cover_every_stage_and_core_once():
     names = [v.name for v in pm.default_variants()]
-    assert len(names) == len(set(names)) == 13
+    assert len(names) == len(set(names)) == 16
+    assert {"qcnet:none", "vectornet:none", "qcnet:online+refiner:pt2pl:unet1d"} <= set(names)
     assert "qcnet:online+diffusion:pl2pl:transformer" in names
     assert "qcnet:online+diffusion:pl2pl:unet1d" not in names  # no ordered axis in pl2pl sets
     for stage in pm.QCNET_STAGES:
@@ -139,6 +142,58 @@ def test_a_fresh_refiner_leaves_the_host_prediction_unchanged():
     np.testing.assert_array_equal(pm.predict(plain, pset), pm.predict(wrapped, pset))
 
 
+def test_no_map_feeds_the_host_an_empty_map():
+    pset = _toy_set()
+    inputs, gt_rows = vectornet_inputs(pset, np.array([0, 1]), "none")
+    assert inputs["map_vectors"].shape == (0, 9) and gt_rows.shape == (0, 9)
+    assert inputs["map_polyline_batch"].numel() == 0
+    q = qcnet_inputs(pset, np.array([0, 1]), "none")
+    assert q["map_data"]["map_polygon"].num_nodes == 0 and q["map_data"].num_graphs == 2
+    model = pm.build(pm.Variant("qcnet", "none"), pset, pm.TrainSettings(hidden_dim=16), seed=0).eval()
+    assert np.isfinite(pm.predict(model, pset)).all()
+    with pytest.raises(ValueError, match="source"):
+        pset.points("hd")
+
+
+def test_the_capacity_control_trains_without_its_diffusion_loss():
+    control = pm.Variant("qcnet", "online+refiner", "pt2pl", "unet1d")
+    assert control.source == "online" and control.diffusion_weight_scale == 0.0
+    assert pm.Variant("qcnet", "online+diffusion", "pt2pl", "unet1d").diffusion_weight_scale == 1.0
+    pset = _toy_set()
+    settings = pm.TrainSettings(steps=3, batch_size=4, hidden_dim=16, refiner_hidden_dim=16)
+    model = pm.build(control, pset, settings, seed=0)
+    info = pm.train(model, pset, settings, seed=0)
+    assert info["diffusion_loss"] > 0  # measured, but not minimised
+
+
+def test_subset_metrics_come_from_one_prediction_pass():
+    pset = _toy_set()
+    model = pm.build(pm.Variant("vectornet", "gt"), pset, pm.TrainSettings(hidden_dim=16), seed=0).eval()
+    keep = np.array([True, False, True, False, True, False])
+    out = pm.evaluate(model, pset, {"all": np.ones(6, bool), "half": keep})
+    assert out["all"] == pm.evaluate(model, pset)
+    assert out["half"]["count"] == 3
+    with pytest.raises(ValueError, match="half"):
+        pm.evaluate(model, pset, {"half": keep[:3]})
+
+
+def test_map_reliance_needs_two_sigma_on_minfde_and_mr():
+    def row(map_, minfde, mr, seed):
+        base = dict(predictor="qcnet", map=map_, stage="-", core="-", seed=seed, split="test")
+        return {**base, "minADE": 1.0, "minFDE": minfde, "MR": mr, "minAHE": 10.0, "minFHE": 5.0}
+
+    gt = [row("gt", 2.0, 0.30, 0), row("gt", 2.1, 0.32, 1)]
+    none = [row("none", 3.0, 0.50, 0), row("none", 3.1, 0.52, 1)]
+    online = [row("online", 2.5, 0.40, 0), row("online", 2.6, 0.42, 1)]
+    rel = pb.map_reliance(gt + none + online, "test")["qcnet"]
+    assert rel["ok"] and rel["minFDE vs none"]["margin"] == pytest.approx(1.0)
+    assert rel["minFDE vs online"]["sigmas"] == pytest.approx(0.5 / np.hypot(0.05, 0.05))
+    close = [row("online", 2.02, 0.40, 0), row("online", 2.12, 0.42, 1)]  # inside the spread
+    assert not pb.map_reliance(gt + none + close, "test")["qcnet"]["ok"]
+    assert not pb.map_reliance(gt + online, "test")["qcnet"]["ok"]  # no `none` row
+    assert "NOT shown" in pb.format_table(gt + none + close, "test")
+
+
 def test_summary_reports_change_and_gap_recovered():
     def row(map_, minfde, seed, stage="-", core="-"):
         base = dict(predictor="qcnet", map=map_, stage=stage, core=core, seed=seed, split="test")
@@ -159,33 +214,57 @@ def test_summary_reports_change_and_gap_recovered():
     assert "gap recovered" in table and "-16.7%" in table
 
 
+def _small_root(shared_data, root, per_split=2):
+    """A data root with the benchmark's places and ``per_split`` WOMD scenes of each split, by symlinks."""
+    root.mkdir(parents=True)
+    for name in ("av2", "nuscenes_mini"):
+        (root / name).symlink_to(shared_data / name)
+    womd = sorted((shared_data / "womd").glob("*.json.gz")) if (shared_data / "womd").is_dir() else []
+    if womd:
+        from mapdiffusion.data.splits import womd_split
+
+        (root / "womd").mkdir()
+        chosen = {}
+        for path in womd:
+            chosen.setdefault(womd_split("womd:" + path.name.removesuffix(".json.gz")), []).append(path)
+        for paths in chosen.values():
+            for path in paths[:per_split]:
+                (root / "womd" / path.name).symlink_to(path)
+    return root
+
+
 def test_end_to_end_on_real_data(shared_data, tmp_path):
     variants = (
-        pm.Variant("qcnet", "online"),
+        pm.Variant("qcnet", "none"),
         pm.Variant("qcnet", "online+diffusion", "cart", "transformer"),
         pm.Variant("vectornet", "online+diffusion", "-", "unet1d"),
     )
     cfg = pb.PredictBenchConfig(
         seeds=(0,),
-        train=pm.TrainSettings(steps=2, hidden_dim=16),
+        train=pm.TrainSettings(steps=3, hidden_dim=16),
+        horizons=(3.0, 6.0),
         max_train_per_scene=4,
         max_test_per_scene=4,
         variants=variants,
     )
+    data = _small_root(shared_data, tmp_path / "data")
     extra = tmp_path / "extra"  # another root of the same layout: two of the nuScenes scenes
     (extra / "nuscenes_mini").mkdir(parents=True)
     for name in ("sd_nuscenes_v1.0-mini_scene-0061.pkl", "sd_nuscenes_v1.0-mini_scene-0757.pkl"):
         (extra / "nuscenes_mini" / name).symlink_to(shared_data / "nuscenes_mini" / name)
-    result = pb.run(shared_data, tmp_path / "out", test_data=extra, cfg=cfg)
+    result = pb.run(data, tmp_path / "out", test_data=extra, cfg=cfg)
     tmp_path = tmp_path / "out"
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["rows"] == json.loads(json.dumps(result["rows"]))
     assert {r["split"] for r in saved["rows"]} == {"test", "extra"}
-    assert len(saved["rows"]) == 2 * len(variants)
+    assert {r["horizon"] for r in saved["rows"]} == {3.0, 6.0}
+    assert {r["subset"] for r in saved["rows"]} == {"all", "turning"}
+    assert len(saved["rows"]) == 2 * 2 * 2 * len(variants)  # horizons, splits, subsets
     for r in saved["rows"]:
         assert set(r) == ROW_KEYS
-        assert all(np.isfinite(r[m]) for m in ("minADE", "minFDE", "MR", "minAHE", "minFHE"))
+        if r["subset"] == "all":
+            assert all(np.isfinite(r[m]) for m in ("minADE", "minFDE", "MR", "minAHE", "minFHE"))
     assert (tmp_path / "prediction.png").stat().st_size > 10_000
-    assert result["num_samples"]["test"] <= 4 * 4
+    assert result["num_samples"]["3.0"]["test"]["all"] <= 4 * (4 + 2)  # 4 places + 2 WOMD scenes
     with pytest.raises(ValueError, match="no scenes"):
-        pb.run(shared_data, tmp_path, test_data=tmp_path / "empty", cfg=cfg)
+        pb.run(data, tmp_path, test_data=tmp_path / "empty", cfg=cfg)

@@ -11,6 +11,7 @@ from mapdiffusion.data.prediction import (
     concatenate_samples,
     prediction_samples,
     scene_samples,
+    turning,
 )
 from mapdiffusion.data.sampling import PoseSampler
 from mapdiffusion.data.schema import AgentType, ElementClass, MapData, Scene, Tracks
@@ -133,3 +134,21 @@ def test_real_scenes_give_samples_near_lanes(shared_data):
     assert np.median(s.history[:, 0, 0]) < -2.0
     assert np.median(s.future[s.future_mask][:, 0]) > 2.0
     assert np.median(np.abs(s.future[:, 0, 1])) < 0.5
+
+
+def test_turning_reads_the_heading_at_the_last_valid_future_step():
+    samples = scene_samples(_scene(), PredictionConfig(history_steps=5, future_steps=10, min_future=5))
+    n = len(samples)
+    assert n > 3 and not turning(samples).any()  # a straight drive
+    heading = samples.future_heading.copy()
+    mask = samples.future_mask.copy()
+    heading[0, -1] = np.deg2rad(45.0)  # turns left by 45°
+    heading[1, -1], mask[1, -1] = np.deg2rad(90.0), False  # the turn is at a masked step: ignored
+    heading[2, :] = np.deg2rad(-170.0)  # a U-turn, wrapped
+    mask[3, :] = False  # no valid future
+    edited = samples.subset(np.arange(n))
+    object.__setattr__(edited, "future_heading", heading)
+    object.__setattr__(edited, "future_mask", mask)
+    flags = turning(edited)
+    assert flags[:4].tolist() == [True, False, True, False]
+    assert turning(edited, min_turn_deg=50.0)[:3].tolist() == [False, False, True]
