@@ -52,7 +52,11 @@ Boston-Seaport but about 1 km from the nearest training ego path, and 0796 is in
 Singapore-Queenstown, which training lacks."""
 
 WOMD_PREFIX = "womd:"
-WOMD_BUCKETS: dict[Split, range] = {Split.TEST: range(0, 2), Split.VAL: range(2, 3), Split.TRAIN: range(3, 10)}
+WOMD_BUCKETS: dict[Split, range] = {
+    Split.TEST: range(0, 2),
+    Split.VAL: range(2, 3),
+    Split.TRAIN: range(3, 10),
+}
 """``sha256(scene id) mod 10`` buckets of each split: 20 % test, 10 % validation, 70 % train."""
 
 
