@@ -62,6 +62,24 @@ class PredictionSet:
         raise ValueError(f"source must be one of {MAP_SOURCES}, got {source!r}")
 
 
+def mirrored(pset: PredictionSet) -> PredictionSet:
+    """The set mirrored left-right in the agent frame: every y and every heading negated (maps,
+    history, future), so a left turn becomes a right turn on a mirrored map."""
+    flip = np.array([1.0, -1.0], np.float32)
+    s = pset.samples
+    samples = PredictionSamples(
+        **{
+            **{k: getattr(s, k) for k in PredictionSamples.__dataclass_fields__},
+            "gt": s.gt * flip,
+            "history": s.history * flip,
+            "history_heading": -s.history_heading,
+            "future": s.future * flip,
+            "future_heading": -s.future_heading,
+        }
+    )
+    return PredictionSet(samples, pset.online * flip, pset.online_mask)
+
+
 def _cache_key(refs: list[SceneRef], config: PredictionConfig, seed: int) -> str:
     files = [
         [str(Path(p).resolve()), Path(p).stat().st_mtime_ns, Path(p).stat().st_size]

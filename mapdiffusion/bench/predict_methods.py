@@ -26,7 +26,13 @@ import torch
 from torch import nn
 
 from mapdiffusion.bench.map_methods import one_cycle
-from mapdiffusion.bench.predict_data import NUM_CLASSES, PredictionSet, qcnet_inputs, vectornet_inputs
+from mapdiffusion.bench.predict_data import (
+    NUM_CLASSES,
+    PredictionSet,
+    mirrored,
+    qcnet_inputs,
+    vectornet_inputs,
+)
 from mapdiffusion.evaluation.prediction_metrics import prediction_metrics
 
 log = logging.getLogger(__name__)
@@ -100,7 +106,18 @@ def default_variants() -> list[Variant]:
 
 @dataclass(frozen=True)
 class TrainSettings:
-    """How each variant is trained (the same for every variant of a predictor)."""
+    """How each variant is trained (the same for every variant of a predictor).
+
+    Args:
+        steps, batch_size, lr: AdamW steps under a one-cycle schedule, samples per step, peak rate.
+        hidden_dim, refiner_hidden_dim: feature widths of the host and of the refiners.
+        diffusion_weight: weight of the diffusion loss next to the host loss.
+        pl2pl_radius: the QCNet-style host's polygon-to-polygon radius (m).
+        ema: decay of an exponential moving average of the weights, evaluated in their place
+            (0: the last weights).
+        mirror: train on each batch mirrored left-right with probability 1/2 (y, headings and the
+            map negated together).
+    """
 
     steps: int = 250
     batch_size: int = 16
@@ -109,6 +126,12 @@ class TrainSettings:
     refiner_hidden_dim: int = 32
     diffusion_weight: float = 10.0
     pl2pl_radius: float = 15.0
+    ema: float = 0.0
+    mirror: bool = False
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"ema must lie in [0, 1), got {self.ema}")
 
 
 class Trained(nn.Module):
@@ -210,7 +233,8 @@ def train(
     sched = one_cycle(opt, settings.lr, settings.steps)
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
-    s = pset.samples
+    sets = (pset, mirrored(pset)) if settings.mirror else (pset,)
+    average = [p.detach().clone() for p in params] if settings.ema else None
     model.train()
     start = time.perf_counter()
     host_hist, diff_hist = [], []
@@ -218,7 +242,9 @@ def train(
     bar = progress(steps, desc=f"train {model.variant.name}", leave=False) if progress else steps
     for _ in bar:
         idx = rng.choice(len(pset), settings.batch_size, replace=False)
-        inputs, gt_rows = model.inputs(pset, idx)
+        batch_set = sets[int(rng.integers(2))] if settings.mirror else pset
+        s = batch_set.samples
+        inputs, gt_rows = model.inputs(batch_set, idx)
         fut = torch.as_tensor(s.future[idx])
         fmask = torch.as_tensor(s.future_mask[idx])
         host = trajectory_loss(model.predict(inputs), fut, fmask).total
@@ -229,8 +255,15 @@ def train(
         torch.nn.utils.clip_grad_norm_(params, 5.0)
         opt.step()
         sched.step()
+        if average is not None:
+            with torch.no_grad():
+                torch._foreach_lerp_(average, [p.detach() for p in params], 1.0 - settings.ema)
         host_hist.append(float(host.detach()))
         diff_hist.append(float(diff.detach()))
+    if average is not None:
+        with torch.no_grad():
+            for p, a in zip(params, average, strict=True):
+                p.copy_(a)
     model.eval()
     out = {
         "seconds": time.perf_counter() - start,

@@ -142,6 +142,44 @@ def test_a_fresh_refiner_leaves_the_host_prediction_unchanged():
     np.testing.assert_array_equal(pm.predict(plain, pset), pm.predict(wrapped, pset))
 
 
+def test_mirrored_negates_every_y_and_heading_and_twice_is_the_identity():
+    from mapdiffusion.bench.predict_data import mirrored
+
+    pset = _toy_set()
+    pset.samples.history_heading[:] = 0.2
+    m = mirrored(pset)
+    np.testing.assert_array_equal(m.samples.gt[..., 1], -pset.samples.gt[..., 1])
+    np.testing.assert_array_equal(m.online[..., 0], pset.online[..., 0])
+    np.testing.assert_array_equal(m.samples.history_heading, -pset.samples.history_heading)
+    np.testing.assert_array_equal(m.online_mask, pset.online_mask)
+    twice = mirrored(m)
+    for key in ("gt", "history", "future", "future_heading", "history_heading"):
+        np.testing.assert_array_equal(getattr(twice.samples, key), getattr(pset.samples, key))
+
+
+def test_ema_evaluates_the_moving_average_of_the_weights():
+    pset = _toy_set()
+    settings = pm.TrainSettings(steps=4, batch_size=4, hidden_dim=16, ema=0.5)
+    model = pm.build(pm.Variant("vectornet", "gt"), pset, settings, seed=0)
+    average = [p.detach().clone() for p in model.parameters()]
+
+    def record(opt, *_):  # the weights after every step, averaged by hand
+        for a, p in zip(average, model.parameters()):
+            a.mul_(0.5).add_(0.5 * p.detach())
+
+    from torch.optim.optimizer import register_optimizer_step_post_hook
+
+    handle = register_optimizer_step_post_hook(record)
+    try:
+        pm.train(model, pset, settings, seed=0)
+    finally:
+        handle.remove()
+    for a, p in zip(average, model.parameters()):
+        torch.testing.assert_close(p.detach(), a)
+    with pytest.raises(ValueError, match="ema"):
+        pm.TrainSettings(ema=1.0)
+
+
 def test_no_map_feeds_the_host_an_empty_map():
     pset = _toy_set()
     inputs, gt_rows = vectornet_inputs(pset, np.array([0, 1]), "none")
