@@ -96,23 +96,32 @@ def _cache_key(refs: list[SceneRef], config: PredictionConfig, seed: int) -> str
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:24]
 
 
+def _load_or_build(path: Path | None, build, fields: tuple[str, ...]) -> dict:
+    """The arrays saved at ``path`` (``.npz``, no pickle), or ``build()``'s, saved there first."""
+    if path is not None and path.exists():
+        with np.load(path) as z:
+            return {k: z[k] for k in fields}
+    arrays = build()
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, **arrays)
+        tmp.replace(path)
+    return arrays
+
+
 def cached_samples(
     refs: list[SceneRef], config: PredictionConfig, cache_dir: Path | None, seed: int = 0
 ) -> PredictionSamples:
     """:func:`~mapdiffusion.data.prediction.prediction_samples`, cached as one ``.npz`` (no pickle)."""
-    if cache_dir is None:
-        return prediction_samples(refs, config, seed)
-    path = Path(cache_dir) / f"prediction-{_cache_key(refs, config, seed)}.npz"
-    if path.exists():
-        with np.load(path) as z:
-            samples = PredictionSamples(**{k: z[k] for k in PredictionSamples.__dataclass_fields__})
+    path = None if cache_dir is None else Path(cache_dir) / f"prediction-{_cache_key(refs, config, seed)}.npz"
+    hit = path is not None and path.exists()
+    fields = tuple(PredictionSamples.__dataclass_fields__)
+    samples = PredictionSamples(
+        **_load_or_build(path, lambda: asdict(prediction_samples(refs, config, seed)), fields)
+    )
+    if hit:
         log.info("  %d samples from the cache (%s)", len(samples), path.name)
-        return samples
-    samples = prediction_samples(refs, config, seed)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **asdict(samples))
-    tmp.replace(path)
     return samples
 
 
@@ -123,16 +132,25 @@ def build_prediction_set(
     seed: int = 0,
     severity: float = 1.0,
 ) -> PredictionSet:
-    """Samples of ``refs`` with one simulated online map each (seeded)."""
+    """Samples of ``refs`` with one simulated online map each (seeded); both cached on disk."""
     samples = cached_samples(refs, config, cache_dir, seed)
-    online, mask, _ = simulate_online_map(
-        samples.gt,
-        samples.gt_mask,
-        OnlineErrorConfig(severity=severity, false_positive_rate=0.0),
-        rng=seed + 1,
-    )
-    n = samples.gt.shape[1]
-    return PredictionSet(samples, online[:, :n].astype(np.float32), samples.gt_mask & mask[:, :n])
+
+    def simulate() -> dict:
+        online, mask, _ = simulate_online_map(
+            samples.gt,
+            samples.gt_mask,
+            OnlineErrorConfig(severity=severity, false_positive_rate=0.0),
+            rng=seed + 1,
+        )
+        n = samples.gt.shape[1]
+        return {"online": online[:, :n].astype(np.float32), "online_mask": samples.gt_mask & mask[:, :n]}
+
+    path = None
+    if cache_dir is not None:
+        key = f"{_cache_key(refs, config, seed)}-{severity:g}"
+        path = Path(cache_dir) / f"online-{key}.npz"
+    arrays = _load_or_build(path, simulate, ("online", "online_mask"))
+    return PredictionSet(samples, arrays["online"], arrays["online_mask"])
 
 
 # ---------------------------------------------------------------------- QCNet

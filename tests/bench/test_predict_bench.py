@@ -306,3 +306,29 @@ def test_end_to_end_on_real_data(shared_data, tmp_path):
     assert result["num_samples"]["3.0"]["test"]["all"] <= 4 * (4 + 2)  # 4 places + 2 WOMD scenes
     with pytest.raises(ValueError, match="no scenes"):
         pb.run(data, tmp_path, test_data=tmp_path / "empty", cfg=cfg)
+
+
+def test_samples_and_online_maps_are_cached_and_reread_exactly(tmp_path, monkeypatch):
+    from mapdiffusion.bench import predict_data as pd
+    from mapdiffusion.data.discover import SceneRef, SourceKind
+    from mapdiffusion.data.prediction import PredictionConfig
+
+    toy = _toy_set().samples
+    scene_file = tmp_path / "scene.pkl"
+    scene_file.write_bytes(b"x")
+    refs = [SceneRef("nuscenes:toy", SourceKind.NUSCENES, scene_file, (scene_file,))]
+    monkeypatch.setattr(pd, "prediction_samples", lambda *a, **k: toy)
+    first = pd.build_prediction_set(refs, PredictionConfig(), tmp_path / "cache", seed=3)
+
+    def fail(*a, **k):
+        raise AssertionError("rebuilt although cached")
+
+    monkeypatch.setattr(pd, "prediction_samples", fail)
+    monkeypatch.setattr(pd, "simulate_online_map", fail)
+    again = pd.build_prediction_set(refs, PredictionConfig(), tmp_path / "cache", seed=3)
+    np.testing.assert_array_equal(again.online, first.online)
+    np.testing.assert_array_equal(again.online_mask, first.online_mask)
+    np.testing.assert_array_equal(again.samples.gt, toy.gt)
+    assert (first.online != toy.gt).any()  # a simulated map, not the ground truth
+    with pytest.raises(AssertionError, match="rebuilt"):  # another seed is another online map
+        pd.build_prediction_set(refs, PredictionConfig(), tmp_path / "cache", seed=4)
