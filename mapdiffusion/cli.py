@@ -63,6 +63,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="score the WOMD validation scenes instead of the test split (for choosing settings)",
     )
+    p.add_argument(
+        "--reliance",
+        action="store_true",
+        help="only the map-reliance rows: each predictor fed no map, the ground truth, the online map",
+    )
     p.set_defaults(func=_bench_predict)
     return parser
 

@@ -63,7 +63,8 @@ class PredictBenchConfig:
 
     Args:
         seeds: one trained model per variant, horizon and seed.
-        train: how every variant is trained.
+        train: how the QCNet-style variants are trained.
+        train_vectornet: how the VectorNet variants are trained (a step costs about a fifth).
         stride: steps between the windows of a track (5 = 0.5 s).
         num_points: P, points per map element.
         horizons: future lengths (s) at 10 Hz; each has its own samples and models.
@@ -77,7 +78,12 @@ class PredictBenchConfig:
     """
 
     seeds: tuple[int, ...] = (0, 1, 2)
-    train: pm.TrainSettings = field(default_factory=pm.TrainSettings)
+    train: pm.TrainSettings = field(
+        default_factory=lambda: pm.TrainSettings(steps=1000, batch_size=32, hidden_dim=64)
+    )
+    train_vectornet: pm.TrainSettings = field(
+        default_factory=lambda: pm.TrainSettings(steps=2000, batch_size=32, hidden_dim=64)
+    )
     stride: int = 5
     num_points: int = 11
     horizons: tuple[float, ...] = (3.0, 6.0)
@@ -97,11 +103,23 @@ class PredictBenchConfig:
         if not self.horizons or any(h <= 0 for h in self.horizons):
             raise ValueError(f"horizons must be positive lengths in s, got {self.horizons}")
 
+    def settings(self, variant: pm.Variant) -> pm.TrainSettings:
+        """The training settings of a variant's predictor."""
+        return self.train_vectornet if variant.predictor == "vectornet" else self.train
+
+    @classmethod
+    def reliance(cls, **overrides) -> PredictBenchConfig:
+        """The map-reliance run alone: every predictor fed no map, the ground truth and the online map."""
+        return cls(
+            **{"variants": tuple(v for v in pm.default_variants() if v.map in pm.BASELINE_MAPS), **overrides}
+        )
+
     @classmethod
     def quick(cls, **overrides) -> PredictBenchConfig:
         base = dict(
             seeds=(0,),
             train=pm.TrainSettings(steps=150),
+            train_vectornet=pm.TrainSettings(steps=150),
             horizons=(3.0,),
             max_train_per_scene=20,
             max_test_per_scene=10,
@@ -159,8 +177,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: PredictBenchC
                 f"test_data {test_data}: no scenes found (expected the layout of ../shared/data)"
             )
     train_refs, eval_refs = _split_refs(refs, "train", data), _split_refs(refs, cfg.eval_split, data)
-    settings = cfg.train
-    rows, timing, counts, online_error, shown = [], [], {}, {}, None
+    rows, timing, counts, online_error, shown, fallback = [], [], {}, {}, None, None
     progress = _progress()
     for horizon in cfg.horizons:
         log.info("horizon %.1f s, train scenes:", horizon)
@@ -186,6 +203,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: PredictBenchC
         runs = [(v, s) for v in cfg.variants for s in cfg.seeds]
         bar = progress(runs, desc=f"bench-predict {horizon:g} s") if progress else runs
         for variant, seed in bar:
+            settings = cfg.settings(variant)
             model = pm.build(variant, train, settings, seed)
             info = pm.train(model, train, settings, seed, progress)
             timing.append({"name": variant.name, "seed": seed, "horizon": horizon, **info})
@@ -207,6 +225,10 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: PredictBenchC
             if shown is None and seed == cfg.seeds[0] and _shows_refined_points(variant):
                 shown = model  # the first such variant draws the figure
                 _figure(out / "prediction.png", evals[cfg.eval_split], shown)
+            elif fallback is None and seed == cfg.seeds[0] and variant.map == "gt":
+                fallback = (model, evals[cfg.eval_split])
+    if shown is None and fallback is not None:  # no refiner in the run: the ground-truth host
+        _figure(out / "prediction.png", fallback[1], fallback[0])
     result = {
         "config": {**asdict(cfg), "variants": [v.name for v in cfg.variants]},
         "num_samples": counts,
@@ -361,7 +383,7 @@ def _figure(path: Path, pset, model: pm.Trained) -> None:
     inputs, _ = model.inputs(pset, np.array([i]))
     with torch.no_grad():
         modes = model.predict(inputs).trajectories[0].numpy()
-        refined = _refined_polylines(model, inputs)
+        refined = _refined_polylines(model, inputs) if model.refiner is not None else []
     fig, ax = plt.subplots(figsize=(9, 5))
     for k, n in enumerate(np.flatnonzero(s.gt_mask[i])):
         ax.plot(*s.gt[i, n].T, color="0.2", lw=1.5, label="ground-truth map" if k == 0 else None)
@@ -385,6 +407,8 @@ def _figure(path: Path, pset, model: pm.Trained) -> None:
 
 def main(args) -> None:
     overrides = {"eval_split": "val"} if getattr(args, "validate", False) else {}
+    if getattr(args, "reliance", False):
+        overrides["variants"] = PredictBenchConfig.reliance().variants
     cfg = PredictBenchConfig.quick(**overrides) if args.quick else PredictBenchConfig(**overrides)
     result = run(Path(args.data), Path(args.out), Path(args.test_data) if args.test_data else None, cfg)
     print(f"samples: {result['num_samples']}")

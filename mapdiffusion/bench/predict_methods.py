@@ -40,6 +40,8 @@ log = logging.getLogger(__name__)
 PREDICTORS = ("qcnet", "vectornet")
 MAPS = ("none", "gt", "online", "online+diffusion", "online+refiner")
 REFINED = ("online+diffusion", "online+refiner")
+BASELINE_MAPS = ("none", "gt", "online")
+"""Maps fed to the host as they are, without a refiner: the map-reliance check compares them."""
 """Maps that pass through a refiner; ``online+refiner`` trains it without its diffusion loss."""
 QCNET_STAGES = ("pt2pl", "pl2pl", "cart", "all")
 
@@ -241,7 +243,7 @@ def train(
     steps = range(settings.steps)
     bar = progress(steps, desc=f"train {model.variant.name}", leave=False) if progress else steps
     for _ in bar:
-        idx = rng.choice(len(pset), settings.batch_size, replace=False)
+        idx = rng.choice(len(pset), min(settings.batch_size, len(pset)), replace=False)
         batch_set = sets[int(rng.integers(2))] if settings.mirror else pset
         s = batch_set.samples
         inputs, gt_rows = model.inputs(batch_set, idx)

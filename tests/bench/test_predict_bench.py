@@ -142,6 +142,17 @@ def test_a_fresh_refiner_leaves_the_host_prediction_unchanged():
     np.testing.assert_array_equal(pm.predict(plain, pset), pm.predict(wrapped, pset))
 
 
+def test_reliance_config_holds_the_unrefined_maps_and_each_predictor_has_its_settings():
+    cfg = pb.PredictBenchConfig.reliance(seeds=(0,))
+    assert {(v.predictor, v.map) for v in cfg.variants} == {
+        (p, m) for p in pm.PREDICTORS for m in ("none", "gt", "online")
+    }
+    assert cfg.settings(pm.Variant("vectornet", "gt")) is cfg.train_vectornet
+    assert cfg.settings(pm.Variant("qcnet", "gt")) is cfg.train
+    with pytest.raises(ValueError, match="eval_split"):
+        pb.PredictBenchConfig(eval_split="train")
+
+
 def test_mirrored_negates_every_y_and_heading_and_twice_is_the_identity():
     from mapdiffusion.bench.predict_data import mirrored
 
@@ -280,6 +291,7 @@ def test_end_to_end_on_real_data(shared_data, tmp_path):
     cfg = pb.PredictBenchConfig(
         seeds=(0,),
         train=pm.TrainSettings(steps=3, hidden_dim=16),
+        train_vectornet=pm.TrainSettings(steps=3, hidden_dim=16),
         horizons=(3.0, 6.0),
         max_train_per_scene=4,
         max_test_per_scene=4,
