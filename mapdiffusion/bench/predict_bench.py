@@ -1,18 +1,23 @@
 """``mapdiffusion bench-predict``: does map diffusion make a predictor better on real tracks?
 
-1. Prediction samples (2 s history, 3 s future at 10 Hz, moving vehicles) from the benchmark's
-   train and test scenes, which are different places (:data:`~mapdiffusion.data.BENCHMARK_SPLIT`),
-   each with its ground-truth map patch and one simulated online map (severity 1, seeded).
+1. Prediction samples from the benchmark's train scenes and its test (or, with ``--validate``,
+   validation) scenes (:mod:`mapdiffusion.data.splits`: the named av2 / nuScenes places and the
+   WOMD scenes split by scene id): every moving vehicle and cyclist every 0.5 s, 2 s of history and
+   a 3 s or 6 s future at 10 Hz (all of it observed), each with its ground-truth map patch and one
+   simulated online map (severity 1, seeded). Samples and online maps are cached on disk.
 2. Every :class:`~mapdiffusion.bench.predict_methods.Variant` (QCNet-style and VectorNet
-   predictors fed the ground-truth map, the online map, or the online map refined by map
-   diffusion trained jointly) is trained on the train samples, once per seed.
-3. Each trained model predicts K = 6 modes for every test sample (and, with ``--test-data``, for
-   every sample of every scene of that folder, split ``"extra"``); minADE, minFDE, MR (2 m),
-   minAHE and minFHE go to ``results.json``, a table like the paper's Table I (mean ± std over
-   seeds, change against the online-map baseline, share of the online → ground-truth gap
-   recovered) and a figure of one test sample.
+   predictors fed no map, the ground-truth map, the online map, or the online map refined by map
+   diffusion trained jointly, and the capacity control) is trained on the train samples, once
+   per horizon and seed.
+3. Each trained model predicts K = 6 modes for every evaluation sample (and, with
+   ``--test-data``, for every sample of every scene of that folder, split ``"extra"``); minADE,
+   minFDE, MR (2 m), minAHE and minFHE of all samples and of the turning subset
+   (:func:`~mapdiffusion.data.prediction.turning`) go to ``results.json``, a table like the
+   paper's Table I (mean ± std over seeds, change against the online-map baseline, share of the
+   online → ground-truth gap recovered), the map-reliance check (:func:`map_reliance`) and a
+   figure of one sample.
 
-Nothing is tuned on the test places: every setting is fixed before the run.
+Nothing is tuned on the test split: settings are chosen with ``--validate``.
 """
 
 from __future__ import annotations
