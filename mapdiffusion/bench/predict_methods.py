@@ -40,9 +40,9 @@ log = logging.getLogger(__name__)
 PREDICTORS = ("qcnet", "vectornet")
 MAPS = ("none", "gt", "online", "online+diffusion", "online+refiner")
 REFINED = ("online+diffusion", "online+refiner")
+"""Maps that pass through a refiner; ``online+refiner`` trains it without its diffusion loss."""
 BASELINE_MAPS = ("none", "gt", "online")
 """Maps fed to the host as they are, without a refiner: the map-reliance check compares them."""
-"""Maps that pass through a refiner; ``online+refiner`` trains it without its diffusion loss."""
 QCNET_STAGES = ("pt2pl", "pl2pl", "cart", "all")
 
 
