@@ -6,10 +6,11 @@ scores it on the WOMD validation scenes, never on the test split: the runs behin
 of ``bench-predict`` (``docs/benchmarks.md``). One line per run, then the mean ± std over seeds.
 
     python benchmarks/predict_host_budget.py --data ../shared/data --out runs/predict \\
-        --predictor qcnet --steps 1000 --seeds 0,1,2
+        --predictor qcnet --steps 2000 --seeds 0,1,2
 
-The sample cache of ``--out`` is bench-predict's. A QCNet-style run of 1000 steps takes about
-3.5 minutes on two cores, a VectorNet run of 2000 steps about 1.5.
+The sample cache of ``--out`` is bench-predict's. With the ground-truth map, a QCNet-style run of
+2000 steps takes about 7 minutes on two cores, a VectorNet run of 2000 steps about 1.5; with no
+map, a fifth of that.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True, help="folder of the sample cache")
     parser.add_argument("--predictor", choices=pm.PREDICTORS, default="qcnet")
     parser.add_argument("--horizon", type=float, default=3.0, help="future length (s)")
-    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--hidden", type=int, default=64)
     parser.add_argument("--lr", type=float, default=3e-3)

@@ -84,7 +84,7 @@ class PredictBenchConfig:
 
     seeds: tuple[int, ...] = (0, 1, 2)
     train: pm.TrainSettings = field(
-        default_factory=lambda: pm.TrainSettings(steps=1000, batch_size=32, hidden_dim=64)
+        default_factory=lambda: pm.TrainSettings(steps=2000, batch_size=32, hidden_dim=64)
     )
     train_vectornet: pm.TrainSettings = field(
         default_factory=lambda: pm.TrainSettings(steps=2000, batch_size=32, hidden_dim=64)
