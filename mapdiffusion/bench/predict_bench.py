@@ -300,7 +300,8 @@ RELIANCE_METRICS = ("minFDE", "MR")
 def map_reliance(rows: list[dict], split: str, horizon: float | None = None, subset: str = "all") -> dict:
     """Does the predictor read the map? Per predictor and metric, the ground-truth map's margin
     over no map and over the online map, in units of the seed spread of the difference
-    (``sqrt(std_a² + std_b²)``); ``ok`` when both margins exceed 2 on minFDE and on MR.
+    (``sqrt(std_a² + std_b²)``); ``ok`` when both margins exceed 2 on minFDE and on MR. With one
+    seed (or no spread at all) the margin in spreads is NaN and reliance is not shown.
     """
     by_key = {e["key"]: e for e in summarize(rows, split, horizon, subset)}
     out = {}
@@ -317,7 +318,9 @@ def map_reliance(rows: list[dict], split: str, horizon: float | None = None, sub
             for m in RELIANCE_METRICS:
                 spread = float(np.hypot(gt[m][1], ref[m][1]))
                 margin = ref[m][0] - gt[m][0]
-                sigmas = margin / spread if spread > 0 else (np.inf if margin > 0 else -np.inf)
+                # one seed has no spread to measure the margin in: undecided, never shown
+                several = min(gt["seeds"], ref["seeds"]) >= 2
+                sigmas = margin / spread if several and spread > 0 else float("nan")
                 entry[f"{m} vs {other}"] = {"margin": margin, "sigmas": float(sigmas)}
                 ok &= bool(sigmas > 2.0)
         out[predictor] = {**entry, "ok": ok}

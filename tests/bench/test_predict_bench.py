@@ -241,6 +241,8 @@ def test_map_reliance_needs_two_sigma_on_minfde_and_mr():
     assert not pb.map_reliance(gt + none + close, "test")["qcnet"]["ok"]
     assert not pb.map_reliance(gt + online, "test")["qcnet"]["ok"]  # no `none` row
     assert "NOT shown" in pb.format_table(gt + none + close, "test")
+    one_seed = pb.map_reliance(gt[:1] + none[:1] + online[:1], "test")["qcnet"]
+    assert not one_seed["ok"] and np.isnan(one_seed["minFDE vs none"]["sigmas"])
 
 
 def test_summary_reports_change_and_gap_recovered():
