@@ -75,8 +75,11 @@ class PredictBenchConfig:
         horizons: future lengths (s) at 10 Hz; each has its own samples and models.
         history_s: history length (s).
         min_speed: an agent is moving when faster than this now (m/s).
-        ahead_m, behind_m, side_m: the map crop around the agent: ``behind_m`` behind,
-            ``ahead_m + 15 m/s · horizon`` ahead (what a fast agent covers), ``side_m`` to each side.
+        ahead_m, behind_m, side_m: the map crop around the agent (m): ``behind_m`` behind,
+            ``ahead_m`` ahead, ``side_m`` to each side. The default is an online mapper's range
+            (MapTR's 60 m x 30 m), where the online-map error model is calibrated: its errors grow
+            with range, and a crop reaching 110 m ahead would extrapolate them to a mean per-point
+            error of 6.7 m.
         max_train_per_scene, max_test_per_scene: a seeded subset of each scene's windows (None: all).
         eval_split: ``"test"``, or ``"val"`` (the WOMD validation scenes) for choosing settings.
         variants: the configurations trained.
@@ -94,9 +97,9 @@ class PredictBenchConfig:
     horizons: tuple[float, ...] = (3.0, 6.0)
     history_s: float = 2.0
     min_speed: float = 1.0
-    ahead_m: float = 20.0
-    behind_m: float = 20.0
-    side_m: float = 30.0
+    ahead_m: float = 30.0
+    behind_m: float = 30.0
+    side_m: float = 15.0
     max_train_per_scene: int | None = None
     max_test_per_scene: int | None = None
     eval_split: str = "test"
@@ -152,7 +155,7 @@ def prediction_config(
         future_steps=future,
         min_future=future,
         patch=PatchConfig(
-            x_range=(-cfg.behind_m, cfg.ahead_m + 15.0 * horizon),
+            x_range=(-cfg.behind_m, cfg.ahead_m),
             y_range=(-cfg.side_m, cfg.side_m),
             num_points=cfg.num_points,
         ),
