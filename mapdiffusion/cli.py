@@ -47,6 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="one neighbour-layer refiner trained 6x longer, and its regression twin (about 25 minutes)",
     )
+    p.add_argument(
+        "--womd",
+        action="store_true",
+        help="train on the WOMD training scenes too (20 patches each); the test split is unchanged",
+    )
     p.set_defaults(func=_bench_map)
     p = sub.add_parser(
         "bench-predict",

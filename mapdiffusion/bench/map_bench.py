@@ -28,9 +28,15 @@ import numpy as np
 import torch
 
 from mapdiffusion.bench import map_methods as mm
-from mapdiffusion.bench.map_data import PatchSet, build_patch_set, simulate, training_draws
+from mapdiffusion.bench.map_data import (
+    PatchSet,
+    build_patch_set,
+    concatenate_patch_sets,
+    simulate,
+    training_draws,
+)
 from mapdiffusion.bench.map_report import format_table, score, spearman
-from mapdiffusion.data import discover_scenes, split_scenes
+from mapdiffusion.data import SourceKind, discover_scenes, split_scenes
 from mapdiffusion.evaluation.baselines import Baseline, apply_baseline, tune_baseline
 from mapdiffusion.schedules import NoiseSchedule
 
@@ -77,6 +83,10 @@ class BenchConfig:
     deterministic_fraction: float = 0.5
     seed: int = 0
     methods: tuple[mm.LearnedMethod, ...] = METHODS
+    # train on the WOMD training scenes too (their patches capped at max_womd_patches_per_scene);
+    # the test split stays the named places either way, so runs with and without compare
+    womd_train: bool = False
+    max_womd_patches_per_scene: int = 20
 
     @classmethod
     def quick(cls) -> BenchConfig:
@@ -206,6 +216,13 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         max_patches_per_scene=cfg.max_train_patches_per_scene,
         seed=cfg.seed,
     )
+    womd = [r for r in split_scenes(refs, "train", strict=False) if r.kind == SourceKind.WOMD]
+    if cfg.womd_train and womd:
+        log.info("WOMD training scenes (%d):", len(womd))
+        extra = build_patch_set(
+            womd, cache, max_patches_per_scene=cfg.max_womd_patches_per_scene, seed=cfg.seed
+        )
+        train = concatenate_patch_sets([train, extra])
     log.info("test scenes:")
     test = build_patch_set(
         split_scenes(refs, "test", womd=False),
@@ -325,6 +342,8 @@ def main(args) -> None:
     if args.quick and args.quality:
         raise SystemExit("bench-map: --quick and --quality are exclusive")
     cfg = BenchConfig.quick() if args.quick else BenchConfig.quality() if args.quality else BenchConfig()
+    if getattr(args, "womd", False):
+        cfg = replace(cfg, womd_train=True)
     result = run(Path(args.data), Path(args.out), Path(args.test_data) if args.test_data else None, cfg)
     print(
         f"t_trunc = {result['t_trunc']}, best learned method (validation): {result['best_method']}, "

@@ -176,6 +176,31 @@ def build_patch_set(
     )
 
 
+def concatenate_patch_sets(parts: list[PatchSet]) -> PatchSet:
+    """One set from several, element slots padded to the largest N (agent slots must agree).
+
+    Raises:
+        ValueError: ``parts`` is empty or their agent tokens differ in shape.
+    """
+    if not parts:
+        raise ValueError("parts must hold at least one PatchSet")
+    if len({p.agents.shape[1:] for p in parts}) != 1:
+        raise ValueError(f"agent tokens must share a shape, got {[p.agents.shape[1:] for p in parts]}")
+    n = max(p.gt.shape[1] for p in parts)
+
+    def pad(a: np.ndarray) -> np.ndarray:
+        return np.pad(a, [(0, 0), (0, n - a.shape[1])] + [(0, 0)] * (a.ndim - 2))
+
+    return PatchSet(
+        gt=np.concatenate([pad(p.gt) for p in parts]),
+        mask=np.concatenate([pad(p.mask) for p in parts]),
+        classes=np.concatenate([pad(p.classes) for p in parts]),
+        agents=np.concatenate([p.agents for p in parts]),
+        agent_mask=np.concatenate([p.agent_mask for p in parts]),
+        scenes=np.concatenate([p.scenes for p in parts]),
+    )
+
+
 @dataclass
 class OnlineSet:
     """Simulated online maps of a :class:`PatchSet`, index-aligned with its ground truth.

@@ -130,3 +130,27 @@ def test_end_kinds_tell_border_joined_and_free_ends_apart():
     kinds = end_kinds(gt, mask)
     assert kinds.tolist() == [[[0, 1], [1, 2], [2, 2], [-1, -1], [-1, -1]]]
     assert end_kinds(gt, mask, join_m=0.2)[0, :2].tolist() == [[0, 2], [2, 2]]
+
+
+def test_concatenate_patch_sets_pads_element_slots():
+    from mapdiffusion.bench.map_data import PatchSet, concatenate_patch_sets
+
+    def part(b, n, fill):
+        return PatchSet(
+            gt=np.full((b, n, 3, 2), fill, np.float32),
+            mask=np.ones((b, n), bool),
+            classes=np.full((b, n), 1),
+            agents=np.zeros((b, 4, 7), np.float32),
+            agent_mask=np.ones((b, 4), bool),
+            scenes=np.array([f"s{fill}"] * b),
+        )
+
+    out = concatenate_patch_sets([part(2, 3, 1.0), part(1, 5, 2.0)])
+    assert out.gt.shape == (3, 5, 3, 2) and len(out) == 3
+    assert out.mask[:2, 3:].sum() == 0 and out.mask[2].all()
+    assert (out.gt[2] == 2.0).all() and (out.gt[:2, :3] == 1.0).all() and (out.gt[:2, 3:] == 0).all()
+    assert out.scenes.tolist() == ["s1.0", "s1.0", "s2.0"]
+    bad = part(1, 2, 0.0)
+    bad.agents = np.zeros((1, 3, 7), np.float32)
+    with pytest.raises(ValueError, match="agent tokens"):
+        concatenate_patch_sets([part(1, 2, 0.0), bad])
