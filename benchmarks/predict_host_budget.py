@@ -27,7 +27,7 @@ from mapdiffusion.bench import predict_bench as pb
 from mapdiffusion.bench import predict_methods as pm
 from mapdiffusion.bench.predict_data import build_prediction_set
 from mapdiffusion.data import discover_scenes, split_scenes
-from mapdiffusion.data.prediction import turning
+from mapdiffusion.data.prediction import turn_ahead, turning
 
 
 def main() -> None:
@@ -52,8 +52,13 @@ def main() -> None:
     pcfg = pb.prediction_config(cfg, None, args.horizon)
     train = build_prediction_set(split_scenes(refs, "train"), pcfg, cache, seed=0)
     val = build_prediction_set(split_scenes(refs, "val", strict=False), pcfg, cache, seed=10_000)
-    subsets = {"all": np.ones(len(val), bool), "turning": turning(val.samples)}
-    print(f"train {len(train)} samples, validation {len(val)} ({subsets['turning'].sum()} turning)")
+    subsets = {
+        "all": np.ones(len(val), bool),
+        "turning": turning(val.samples),
+        "turn_ahead": turn_ahead(val.samples),
+    }
+    counts = ", ".join(f"{k} {int(v.sum())}" for k, v in subsets.items())
+    print(f"train {len(train)} samples, validation {len(val)} ({counts})")
     settings = pm.TrainSettings(
         steps=args.steps,
         batch_size=args.batch,

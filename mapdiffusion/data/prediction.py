@@ -111,6 +111,20 @@ def turning(samples: PredictionSamples, min_turn_deg: float = TURN_DEG) -> np.nd
     return (last >= 0) & (np.abs(_wrap(final)) >= np.deg2rad(min_turn_deg))
 
 
+def turn_ahead(
+    samples: PredictionSamples, min_turn_deg: float = TURN_DEG, max_history_turn_deg: float = 5.0
+) -> np.ndarray:
+    """``(S,)`` True for turning samples (:func:`turning`) whose history does not show the turn:
+    over the observed history the heading changed by at most ``max_history_turn_deg``. There the
+    past alone cannot tell that a turn comes; only the map can.
+    """
+    first = np.where(samples.history_mask, np.arange(samples.history_mask.shape[1]), np.inf).min(1)
+    first = np.nan_to_num(first, posinf=samples.history_mask.shape[1] - 1).astype(int)
+    start = np.take_along_axis(samples.history_heading, first[:, None], 1)[:, 0]
+    straight = np.abs(_wrap(start)) <= np.deg2rad(max_history_turn_deg)
+    return turning(samples, min_turn_deg) & straight
+
+
 def _wrap(angle: np.ndarray) -> np.ndarray:
     return (angle + np.pi) % (2 * np.pi) - np.pi
 

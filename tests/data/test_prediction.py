@@ -11,6 +11,7 @@ from mapdiffusion.data.prediction import (
     concatenate_samples,
     prediction_samples,
     scene_samples,
+    turn_ahead,
     turning,
 )
 from mapdiffusion.data.sampling import PoseSampler
@@ -152,3 +153,17 @@ def test_turning_reads_the_heading_at_the_last_valid_future_step():
     flags = turning(edited)
     assert flags[:4].tolist() == [True, False, True, False]
     assert turning(edited, min_turn_deg=50.0)[:3].tolist() == [False, False, True]
+
+
+def test_turn_ahead_keeps_the_turns_whose_history_is_straight():
+    samples = scene_samples(_scene(), PredictionConfig(history_steps=5, future_steps=10, min_future=5))
+    edited = samples.subset(np.arange(len(samples)))
+    heading = edited.future_heading.copy()
+    history = edited.history_heading.copy()
+    heading[0, -1] = heading[1, -1] = np.deg2rad(45.0)  # both turn ahead
+    history[1, 0] = np.deg2rad(-20.0)  # but sample 1 was already turning 0.5 s ago
+    object.__setattr__(edited, "future_heading", heading)
+    object.__setattr__(edited, "history_heading", history)
+    flags = turn_ahead(edited)
+    assert flags[:3].tolist() == [True, False, False]
+    assert turn_ahead(edited, max_history_turn_deg=30.0)[:2].tolist() == [True, True]
