@@ -216,8 +216,12 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         max_patches_per_scene=cfg.max_train_patches_per_scene,
         seed=cfg.seed,
     )
-    womd = [r for r in split_scenes(refs, "train", strict=False) if r.kind == SourceKind.WOMD]
-    if cfg.womd_train and womd:
+    womd = (
+        [r for r in split_scenes(refs, "train", strict=False) if r.kind == SourceKind.WOMD]
+        if cfg.womd_train
+        else []
+    )
+    if womd:
         log.info("WOMD training scenes (%d):", len(womd))
         extra = build_patch_set(
             womd, cache, max_patches_per_scene=cfg.max_womd_patches_per_scene, seed=cfg.seed

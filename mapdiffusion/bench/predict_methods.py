@@ -235,7 +235,7 @@ def train(
     sched = one_cycle(opt, settings.lr, settings.steps)
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
-    sets = (pset, mirrored(pset)) if settings.mirror else (pset,)
+    mirror = mirrored(pset) if settings.mirror else None
     average = [p.detach().clone() for p in params] if settings.ema else None
     model.train()
     start = time.perf_counter()
@@ -244,7 +244,7 @@ def train(
     bar = progress(steps, desc=f"train {model.variant.name}", leave=False) if progress else steps
     for _ in bar:
         idx = rng.choice(len(pset), min(settings.batch_size, len(pset)), replace=False)
-        batch_set = sets[int(rng.integers(2))] if settings.mirror else pset
+        batch_set = mirror if mirror is not None and rng.integers(2) else pset
         s = batch_set.samples
         inputs, gt_rows = model.inputs(batch_set, idx)
         fut = torch.as_tensor(s.future[idx])

@@ -209,10 +209,25 @@ def test_the_capacity_control_trains_without_its_diffusion_loss():
     assert control.source == "online" and control.diffusion_weight_scale == 0.0
     assert pm.Variant("qcnet", "online+diffusion", "pt2pl", "unet1d").diffusion_weight_scale == 1.0
     pset = _toy_set()
-    settings = pm.TrainSettings(steps=3, batch_size=4, hidden_dim=16, refiner_hidden_dim=16)
-    model = pm.build(control, pset, settings, seed=0)
-    info = pm.train(model, pset, settings, seed=0)
+
+    def trained(variant, weight):
+        settings = pm.TrainSettings(
+            steps=3, batch_size=4, hidden_dim=16, refiner_hidden_dim=16, diffusion_weight=weight
+        )
+        model = pm.build(variant, pset, settings, seed=0)
+        info = pm.train(model, pset, settings, seed=0)
+        return [p.detach().clone() for p in model.parameters()], info
+
+    # the control ends where it ends whatever the diffusion weight: that loss never reaches it
+    light, info = trained(control, 1.0)
+    heavy, _ = trained(control, 1e4)
     assert info["diffusion_loss"] > 0  # measured, but not minimised
+    for a, b in zip(light, heavy, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    refined = pm.Variant("qcnet", "online+diffusion", "pt2pl", "unet1d")
+    light, _ = trained(refined, 1.0)
+    heavy, _ = trained(refined, 1e4)
+    assert any(not torch.equal(a, b) for a, b in zip(light, heavy, strict=True))
 
 
 def test_subset_metrics_come_from_one_prediction_pass():
