@@ -15,7 +15,7 @@ see permutation-equivariant operations.
 from mapdiffusion._version import __version__
 from mapdiffusion.codecs import FeatureCodec, cartesian, polar, vectornet
 from mapdiffusion.config import MapDiffusionConfig, ScheduleConfig
-from mapdiffusion.denoisers import DenoiserConfig
+from mapdiffusion.denoisers import DenoiserConfig, TrustConfig
 from mapdiffusion.diffusion import MapDiffusion, RefineOutput, SampleOutput
 
 __all__ = [
@@ -26,6 +26,7 @@ __all__ = [
     "RefineOutput",
     "SampleOutput",
     "ScheduleConfig",
+    "TrustConfig",
     "__version__",
     "cartesian",
     "polar",

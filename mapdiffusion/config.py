@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 from mapdiffusion.codecs import FeatureCodec, cartesian, codec_from_dict
 from mapdiffusion.denoisers import DenoiserConfig
+from mapdiffusion.denoisers.trust import TrustConfig
 from mapdiffusion.schedules import BetaSchedule, Prediction
 
 
@@ -45,6 +46,9 @@ class MapDiffusionConfig:
         min_points: the fewest points an element may have. Polylines need 2 (a single point has
             no direction, so P = 1 is refused by default); set 1 for set-valued inputs whose
             "elements" are single vectors, such as the incoming edges of a polygon.
+        trust: build a :class:`~mapdiffusion.denoisers.trust.TrustHead` that decides per element
+            whether to apply the correction and predicts each returned point's error; ``None``
+            refines every element and predicts no error.
     """
 
     codec: FeatureCodec = field(default_factory=cartesian)
@@ -54,6 +58,7 @@ class MapDiffusionConfig:
     prediction: str = Prediction.X0.value
     loss_reduction: str = "mean"
     min_points: int = 2
+    trust: TrustConfig | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "prediction", Prediction(self.prediction).value)
@@ -86,12 +91,15 @@ class MapDiffusionConfig:
             "prediction": self.prediction,
             "loss_reduction": self.loss_reduction,
             "min_points": self.min_points,
+            "trust": None if self.trust is None else self.trust.to_dict(),
         }
 
     @classmethod
     def from_dict(cls, data: dict) -> MapDiffusionConfig:
         data = dict(data)
+        trust = data.pop("trust", None)  # absent from checkpoints written before the trust head
         return cls(
+            trust=None if trust is None else TrustConfig(**trust),
             codec=codec_from_dict(data.pop("codec")),
             denoiser=DenoiserConfig(**data.pop("denoiser")),
             schedule=ScheduleConfig(**data.pop("schedule")),

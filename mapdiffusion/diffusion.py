@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -11,7 +12,9 @@ from mapdiffusion import samplers
 from mapdiffusion._validation import check_context, check_finite, check_same, check_tensor, resolve_masks
 from mapdiffusion.config import MapDiffusionConfig
 from mapdiffusion.denoisers import build_denoiser
+from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_REFINED, TrustHead
 from mapdiffusion.schedules import NoiseSchedule, Prediction, Truncation, from_x0
+from mapdiffusion.smoothing import whittaker_smooth
 
 
 @dataclass(frozen=True)
@@ -20,10 +23,24 @@ class RefineOutput:
     refined: ``(B, N, P, D_in)`` the refined map in physical units; invalid points are returned
         exactly as given.
     timesteps: ``(k + 1,)`` the steps visited, ``t_trunc`` first and ``0`` last.
+    refined_elements: ``(B, N)`` bool, the elements that were changed (the others are returned
+        bit for bit); ``None`` when every element was refined.
+    choice: ``(B, N)`` int, the candidate returned for each element
+        (:data:`~mapdiffusion.denoisers.trust.CANDIDATES`: 0 the online element, 1 its refinement,
+        2 and 3 the two smoothed); ``None`` without a trust head.
+    trust: ``(B, N)`` the trust head's probability that changing an element lowers its error.
+    spread: ``(B, N, P)`` the trust head's predicted error ``sqrt(E‖refined - truth‖²)`` of each
+        returned point over the codec's linear channels, in their unit (m for Cartesian maps);
+        0 at invalid points.
+    ``trust`` and ``spread`` are ``None`` for a model built without a trust head.
     """
 
     refined: torch.Tensor
     timesteps: torch.Tensor
+    refined_elements: torch.Tensor | None = None
+    trust: torch.Tensor | None = None
+    spread: torch.Tensor | None = None
+    choice: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -72,6 +89,12 @@ class MapDiffusion(nn.Module):
         self.truncation = Truncation(cfg.t_trunc, cfg.schedule.num_train_timesteps)
         self.prediction = Prediction(cfg.prediction)
         self.denoiser = build_denoiser(cfg.denoiser)
+        self.trust = None
+        if cfg.trust is not None:
+            sigma = self.noise_scale()
+            physical = math.sqrt(sum(s * s for s in self.codec.scale)) if self.codec.linear_dims else 1.0
+            num_classes = cfg.denoiser.num_classes
+            self.trust = TrustHead(cfg.trust, self.codec.latent_dim, num_classes, sigma, sigma * physical)
 
     # ------------------------------------------------------------------ inputs
     def _prepare(self, name, x, element_mask, point_mask):
@@ -155,6 +178,8 @@ class MapDiffusion(nn.Module):
         deterministic_fraction: float = 0.0,
         context_polylines: torch.Tensor | None = None,
         context_mask: torch.Tensor | None = None,
+        tangent_weight: float = 0.0,
+        trust_weight: float = 1.0,
     ) -> torch.Tensor:
         """Diffusion loss of eq. 7: noise the *online* map at ``t ~ U[1, t_trunc]``, regress ``target``.
 
@@ -176,14 +201,26 @@ class MapDiffusion(nn.Module):
         observed in the scene) are read, never noised or refined, by a denoiser built with
         ``DenoiserConfig(context_polylines=True)``.
 
+        ``tangent_weight`` adds the same error on the segments between consecutive valid points
+        (``x̂_0[i+1] - x̂_0[i]`` against the target's), a tangent term: rough corrections and wrong
+        headings cost more than the point error alone says.
+
+        A model with a trust head also trains it, with weight ``trust_weight``, on the correction
+        the denoiser proposes at the deterministic start (a no-grad pass, so the head learns to
+        judge the denoiser without changing it; see :mod:`mapdiffusion.denoisers.trust`).
+
         Returns:
             A scalar tensor (0 with a gradient path when no point is valid).
 
         Raises:
-            ValueError: ``deterministic_fraction`` outside ``[0, 1]`` (and the input checks).
+            ValueError: ``deterministic_fraction`` outside ``[0, 1]``, a negative ``tangent_weight``
+                or ``trust_weight`` (and the input checks).
         """
         if not 0.0 <= float(deterministic_fraction) <= 1.0:
             raise ValueError(f"deterministic_fraction must lie in [0, 1], got {deterministic_fraction!r}")
+        for name, value in (("tangent_weight", tangent_weight), ("trust_weight", trust_weight)):
+            if not (math.isfinite(float(value)) and float(value) >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         x, element_mask, point_mask = self._prepare("online", online, element_mask, point_mask)
         z_online = self.codec.encode(x)
         if target is None:
@@ -216,15 +253,85 @@ class MapDiffusion(nn.Module):
         x_t = ab.sqrt() * x_scaled
         pred = from_x0(x0_hat, x_t, ab, self.prediction)
         goal = from_x0(z_target, x_t, ab, self.prediction)
-        err = ((pred - goal) ** 2).sum(-1) * point_mask.to(x.dtype)
+        total = self._reduce(((pred - goal) ** 2).sum(-1), point_mask, b)
+        if tangent_weight > 0:
+            segment = point_mask[..., 1:] & point_mask[..., :-1]
+            d_pred = torch.diff(x0_hat, dim=-2)
+            d_goal = torch.diff(z_target, dim=-2)
+            total = total + tangent_weight * self._reduce(((d_pred - d_goal) ** 2).sum(-1), segment, b)
+        if self.trust is not None and trust_weight > 0:
+            masks = (element_mask, point_mask, cond, cond_mask, element_class, *ctx)
+            target_x = x if target is None else target.masked_fill(~point_mask[..., None], 0.0)
+            total = total + trust_weight * self._trust_loss(x, z_online, z_target, target_x, masks)
+        return total
+
+    def _reduce(self, err: torch.Tensor, mask: torch.Tensor, batch: int) -> torch.Tensor:
+        err = err * mask.to(err.dtype)
         if self.config.loss_reduction == "sum":
-            return err.sum() / max(b, 1)
-        return err.sum() / point_mask.sum().clamp(min=1)
+            return err.sum() / max(batch, 1)
+        return err.sum() / mask.sum().clamp(min=1)
+
+    def _judge(self, z: torch.Tensor, masks: tuple):
+        """The first-step ``x̂_0`` at the deterministic start and the trust head's verdict on it:
+        ``(x̂_0, logits (B, N, C), log_spread (B, N, P))``."""
+        t = torch.full((z.shape[0],), self.truncation.t_trunc, dtype=torch.long, device=z.device)
+        x0 = self._x0_hat(z, t, *masks)
+        logits, log_spread = self.trust(z, x0 - z, masks[0], masks[1], masks[4])
+        return x0, logits, log_spread
+
+    def _smooth(self, z: torch.Tensor, point_mask: torch.Tensor) -> torch.Tensor:
+        """The smoothing-spline candidate: the linear latent channels smoothed along P."""
+        n_lin = len(self.codec.linear_dims)
+        lin = whittaker_smooth(z[..., :n_lin], point_mask, self.config.trust.smoothing)
+        return torch.cat([lin, z[..., n_lin:]], dim=-1)
+
+    def _candidates(self, z: torch.Tensor, refined: torch.Tensor, point_mask: torch.Tensor) -> torch.Tensor:
+        """``(B, N, C, P, D)``: the latent of each candidate, in the order of ``CANDIDATES``."""
+        cands = [z, refined]
+        if self.config.trust.smoothing > 0:
+            cands += [self._smooth(z, point_mask), self._smooth(refined, point_mask)]
+        return torch.stack(cands, dim=2)
+
+    @staticmethod
+    def _pick(candidates: torch.Tensor, choice: torch.Tensor) -> torch.Tensor:
+        index = choice[:, :, None, None, None].expand(-1, -1, 1, *candidates.shape[3:])
+        return candidates.gather(2, index)[:, :, 0]
+
+    def _trust_loss(self, x, z_online, z_target, target_x, masks) -> torch.Tensor:
+        """Choice: expected regret over the candidates. Spread: Gaussian NLL of the returned error."""
+        element_mask, point_mask = masks[0], masks[1]
+        with torch.no_grad():
+            t = torch.full((x.shape[0],), self.truncation.t_trunc, dtype=torch.long, device=x.device)
+            x0 = self._x0_hat(z_online, t, *masks)
+            cands = self._candidates(z_online, x0, point_mask)
+        logits, log_spread = self.trust(z_online, x0 - z_online, element_mask, point_mask, masks[4])
+        pm = (point_mask & element_mask[..., None]).to(x.dtype)
+        err = (((cands - z_target[:, :, None]) ** 2).sum(-1) * pm[:, :, None]).sum(-1)
+        best = err.min(-1, keepdim=True).values
+        span = (err.max(-1).values - best[..., 0]) * element_mask.to(x.dtype)
+        regret = (torch.softmax(logits, -1) * (err - best)).sum(-1) * element_mask.to(x.dtype)
+        loss = regret.sum() / span.sum().clamp(min=torch.finfo(x.dtype).tiny)
+        lin = list(self.codec.linear_dims)
+        if lin:
+            choice = logits.detach().argmax(-1)
+            returned = self.codec.apply_refinement(x, z_online, self._pick(cands, choice))
+            e2 = ((returned - target_x)[..., lin] ** 2).sum(-1)
+            nll = log_spread + 0.5 * e2 * torch.exp(-2 * log_spread)
+            loss = loss + (nll * pm).sum() / pm.sum().clamp(min=1)
+        return loss
 
     # ------------------------------------------------------------------ inference
-    def _sample_latent(self, x_start, num_steps, sampler, eta, generator, masks):
+    def _sample_latent(self, x_start, num_steps, sampler, eta, generator, masks, hold=None, first=None):
+        """Walk the grid from ``x_start``. Elements outside ``hold`` (``(B, N)``, refined ones
+        True) predict their own state, so they stay where they are; ``first`` is the already
+        computed ``x̂_0`` of the first step."""
         grid = self.truncation.inference_timesteps(num_steps)
-        denoise = lambda xs, t: self._x0_hat(xs, t, *masks)  # noqa: E731
+        pending = [] if first is None else [first]
+
+        def denoise(xs, t):
+            x0 = pending.pop() if pending else self._x0_hat(xs, t, *masks)
+            return x0 if hold is None else torch.where(hold[..., None, None], x0, xs)
+
         if sampler == "ddim":
             return samplers.ddim(denoise, x_start, grid, self.schedule, eta=eta, generator=generator)
         if sampler == "ddpm":
@@ -246,6 +353,7 @@ class MapDiffusion(nn.Module):
         generator: torch.Generator | None = None,
         context_polylines: torch.Tensor | None = None,
         context_mask: torch.Tensor | None = None,
+        refine_elements: torch.Tensor | None = None,
     ) -> RefineOutput:
         """Refine an online map by truncated reverse diffusion from ``t_trunc`` to 0.
 
@@ -258,10 +366,17 @@ class MapDiffusion(nn.Module):
             generator: random source for the noised start and stochastic samplers.
             context_polylines: ``(B, M, S, D_in)`` polylines the denoiser reads but never moves
                 (see :meth:`loss`), with their ``(B, M, S)`` ``context_mask``.
+            refine_elements: ``(B, N)`` bool, refine these elements and return the others bit
+                for bit, in place of the trust head's verdict (for instance an oracle's).
+
+        With a trust head (``MapDiffusionConfig(trust=...)``) the head judges the correction the
+        denoiser proposes at the deterministic start: the elements it trusts are refined, the
+        others hold their state through every step and are returned exactly.
         """
         x, element_mask, point_mask = self._prepare("online", online, element_mask, point_mask)
         if start not in ("deterministic", "noised"):
             raise ValueError(f"start must be 'deterministic' or 'noised', got {start!r}")
+        hold = self._check_refine_elements(refine_elements, element_mask)
         z = self.codec.encode(x)
         if x.shape[1] == 0:
             return RefineOutput(online.clone(), self.truncation.inference_timesteps(num_steps))
@@ -271,10 +386,43 @@ class MapDiffusion(nn.Module):
             x_start = z + self.noise_scale() * eps
         ctx = self._context(context_polylines, context_mask, x.shape[0])
         masks = (element_mask, point_mask, cond, cond_mask, element_class, *ctx)
-        out = self._sample_latent(x_start, num_steps, sampler, eta, generator, masks)
-        refined = self.codec.apply_refinement(x, z, out.sample)
+        first = trust = spread = choice = None
+        if self.trust is not None:
+            x0, logits, log_spread = self._judge(z, masks)
+            first = x0 if start == "deterministic" else None
+            trust = (1 - torch.softmax(logits, -1)[..., ONLINE]).masked_fill(~element_mask, 0.0)
+            spread = torch.exp(log_spread).masked_fill(~(point_mask & element_mask[..., None]), 0.0)
+            choice = logits.argmax(-1)
+        if hold is not None:  # the caller's (oracle) verdict: refine these, return the others
+            choice = torch.where(hold, REFINED, ONLINE)
+        if choice is not None:
+            choice = choice.masked_fill(~element_mask, ONLINE)
+            hold = (choice == REFINED) | (choice == SMOOTHED_REFINED)
+        out = self._sample_latent(x_start, num_steps, sampler, eta, generator, masks, hold, first)
+        latent = out.sample
+        if choice is not None and self.config.trust is not None:
+            latent = self._pick(self._candidates(z, out.sample, point_mask), choice)
+        refined = self.codec.apply_refinement(x, z, latent)
         refined = torch.where(point_mask[..., None], refined, online)
-        return RefineOutput(refined, out.timesteps)
+        changed = None
+        if choice is not None:
+            changed = choice != ONLINE
+            refined = torch.where(changed[..., None, None], refined, online)
+        return RefineOutput(refined, out.timesteps, changed, trust, spread, choice)
+
+    def _check_refine_elements(self, refine_elements, element_mask):
+        if refine_elements is None:
+            return None
+        if not isinstance(refine_elements, torch.Tensor) or refine_elements.dtype != torch.bool:
+            raise TypeError(
+                f"refine_elements must be a bool tensor of shape (B, N), got {refine_elements!r:.80}"
+            )
+        if refine_elements.shape != element_mask.shape:
+            raise ValueError(
+                f"refine_elements must have shape (B, N) = {tuple(element_mask.shape)}, "
+                f"got {tuple(refine_elements.shape)}"
+            )
+        return refine_elements.to(element_mask.device) & element_mask
 
     def sample(
         self,
@@ -292,7 +440,11 @@ class MapDiffusion(nn.Module):
         context_polylines: torch.Tensor | None = None,
         context_mask: torch.Tensor | None = None,
     ) -> SampleOutput:
-        """K hypotheses from K independent noised starts, and their per-point spread."""
+        """K hypotheses from K independent noised starts, and their per-point spread.
+
+        With a trust head, the elements it does not trust (judged at the deterministic start, as
+        in :meth:`refine`) are returned exactly in every hypothesis, with zero spread.
+        """
         if not isinstance(num_samples, int) or num_samples < 1:
             raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}")
         x, element_mask, point_mask = self._prepare("online", online, element_mask, point_mask)
@@ -307,16 +459,36 @@ class MapDiffusion(nn.Module):
             grid = self.truncation.inference_timesteps(num_steps)
             empty = online.new_zeros(online.shape[:3])
             return SampleOutput(online[None].repeat(k, 1, 1, 1, 1), online.clone(), empty, grid)
-        out = self._sample_latent(z + self.noise_scale() * eps, num_steps, sampler, eta, generator, masks)
-        samples = self.codec.apply_refinement(xk, z, out.sample).reshape(k, b, *x.shape[1:])
-        z_mean = out.sample.reshape(k, b, *z.shape[1:]).mean(0)
+        hold = choice = None
+        if self.trust is not None:
+            single = (element_mask, point_mask, cond, cond_mask, element_class, *ctx)
+            _, logits, _ = self._judge(self.codec.encode(x), single)
+            choice = rep(logits.argmax(-1).masked_fill(~element_mask, ONLINE))
+            hold = (choice == REFINED) | (choice == SMOOTHED_REFINED)
+        out = self._sample_latent(
+            z + self.noise_scale() * eps, num_steps, sampler, eta, generator, masks, hold
+        )
+        final = out.sample
+        if choice is not None:
+            final = self._pick(
+                self._candidates(z, torch.where(hold[..., None, None], out.sample, z), masks[1]), choice
+            )
+        samples = self.codec.apply_refinement(xk, z, final).reshape(k, b, *x.shape[1:])
+        z_mean = final.reshape(k, b, *z.shape[1:]).mean(0)
         mean = self.codec.apply_refinement(x, self.codec.encode(x), z_mean)
         lin = list(self.codec.linear_dims)
         spread = ((samples - mean[None])[..., lin] ** 2).sum(-1).mean(0).sqrt()
         valid = point_mask[..., None]
+        if hold is not None:  # held elements: one value in every sample, however a mean rounds
+            kept = ~hold[:b, :, None, None]
+            changed = (choice[:b] != ONLINE)[:, :, None, None]
+            valid = valid & changed
+            mean = torch.where(kept & changed, samples[0], mean)
         samples = torch.where(valid[None], samples, online[None])
         mean = torch.where(valid, mean, online)
         spread = spread.masked_fill(~point_mask, 0.0)
+        if hold is not None:
+            spread = spread.masked_fill(~hold[:b, :, None], 0.0)
         return SampleOutput(samples, mean, spread, out.timesteps)
 
     def forward(self, online: torch.Tensor, *args, **kwargs) -> RefineOutput:

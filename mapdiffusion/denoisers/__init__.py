@@ -4,6 +4,7 @@ All share one forward contract (:class:`Denoiser`); :func:`build_denoiser` picks
 
 from mapdiffusion.denoisers.base import Denoiser, DenoiserConfig
 from mapdiffusion.denoisers.transformer import TransformerDenoiser
+from mapdiffusion.denoisers.trust import TrustConfig, TrustHead
 from mapdiffusion.denoisers.unet1d import UNet1DDenoiser
 
 CORES: dict[str, type[Denoiser]] = {"unet1d": UNet1DDenoiser, "transformer": TransformerDenoiser}
@@ -14,4 +15,13 @@ def build_denoiser(config: DenoiserConfig) -> Denoiser:
     return CORES[config.kind](config)
 
 
-__all__ = ["CORES", "Denoiser", "DenoiserConfig", "TransformerDenoiser", "UNet1DDenoiser", "build_denoiser"]
+__all__ = [
+    "CORES",
+    "Denoiser",
+    "DenoiserConfig",
+    "TransformerDenoiser",
+    "TrustConfig",
+    "TrustHead",
+    "UNet1DDenoiser",
+    "build_denoiser",
+]

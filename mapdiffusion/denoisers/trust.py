@@ -1,0 +1,147 @@
+"""The trust head: per element, which candidate to return; per point, how wrong the result is.
+
+An MSE-trained refiner returns the posterior mean, and on a map that looks nearly clean that mean is
+a small shrunken correction, not zero: it moves a correct map. The trust head judges the correction
+instead of making it. It reads the online map (latent) and the correction the denoiser proposes at
+the deterministic start, and returns
+
+* per element, **logits over candidates** (:data:`CANDIDATES`): the online element itself (returned
+  bit for bit: an element judged clean starts, in diffusion terms, at ``t = 0``), the refinement,
+  and with ``smoothing > 0`` the two smoothed by a discrete smoothing spline
+  (:func:`~mapdiffusion.smoothing.whittaker_smooth`). The most probable candidate is returned;
+* a per-point **spread** (the physical units of the codec's linear channels, m for Cartesian maps):
+  the predicted root-mean-square error ``sqrt(E‖x̂ - x‖²)`` of the point the model returns.
+
+It is trained beside the denoiser (see :meth:`~mapdiffusion.MapDiffusion.loss`) on detached
+inputs, so it learns to judge the denoiser without changing it: the choice by its expected regret
+(the probability it puts on each candidate times that candidate's excess squared error over the
+best one, so its most probable candidate minimises the expected error of the returned map), the
+spread by the Gaussian negative log-likelihood of the error of the map actually returned.
+
+Permutation-equivariant across elements (pooling only), ordered along points.
+
+Shapes:
+    z, correction ``(B, N, P, D)`` latent; element_mask ``(B, N)``; point_mask ``(B, N, P)``;
+    element_class ``(B, N)`` int → logits ``(B, N, C)``, log_spread ``(B, N, P)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from einops import rearrange
+from torch import nn
+
+from mapdiffusion.denoisers.layers import masked_mean
+
+CANDIDATES = ("online", "refined", "smoothed online", "smoothed refinement")
+"""What the head chooses from, by index; the last two exist only with ``smoothing > 0``."""
+ONLINE, REFINED, SMOOTHED_ONLINE, SMOOTHED_REFINED = range(4)
+
+
+@dataclass(frozen=True)
+class TrustConfig:
+    """Configuration of the :class:`TrustHead`; JSON-serialisable and saved with the weights.
+
+    Args:
+        hidden_dim: width of its point and element features.
+        smoothing: ``λ`` of the smoothing-spline candidates (per point spacing, on the codec's
+            linear latent channels); 0 offers only the online element and its refinement.
+    """
+
+    hidden_dim: int = 64
+    smoothing: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.hidden_dim < 1:
+            raise ValueError(f"hidden_dim must be >= 1, got {self.hidden_dim}")
+        if not (0.0 <= float(self.smoothing) < float("inf")):
+            raise ValueError(f"smoothing must be a finite number >= 0, got {self.smoothing!r}")
+
+    @property
+    def num_candidates(self) -> int:
+        return 4 if self.smoothing > 0 else 2
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _first_difference(z: torch.Tensor, point_mask: torch.Tensor) -> torch.Tensor:
+    """``z[i+1] - z[i]`` along P where both points are valid, else 0; the last point repeats it."""
+    d1 = torch.zeros_like(z)
+    both = (point_mask[..., 1:] & point_mask[..., :-1])[..., None].to(z.dtype)
+    d1[..., :-1, :] = (z[..., 1:, :] - z[..., :-1, :]) * both
+    d1[..., -1, :] = d1[..., -2, :] if z.shape[-2] > 1 else 0.0
+    return d1
+
+
+def _second_difference(z: torch.Tensor, point_mask: torch.Tensor) -> torch.Tensor:
+    """``z[i-1] - 2 z[i] + z[i+1]`` along P where all three points are valid, else 0 (roughness)."""
+    d2 = torch.zeros_like(z)
+    inner = point_mask[..., :-2] & point_mask[..., 1:-1] & point_mask[..., 2:]
+    d2[..., 1:-1, :] = (z[..., :-2, :] - 2 * z[..., 1:-1, :] + z[..., 2:, :]) * inner[..., None].to(z.dtype)
+    return d2
+
+
+class TrustHead(nn.Module):
+    """Gate and spread from the online latent and the proposed correction.
+
+    Args:
+        config: its width and threshold.
+        latent_dim: ``D`` of the latent.
+        num_classes: element classes embedded (0: none).
+        feature_scale: latent length that maps to 1 in its inputs (the noise scale at
+            ``t_trunc``: corrections and roughness are that small).
+        spread_scale: the physical length its spread starts at (the noise scale in physical units).
+    """
+
+    def __init__(
+        self,
+        config: TrustConfig,
+        latent_dim: int,
+        num_classes: int,
+        feature_scale: float,
+        spread_scale: float,
+    ) -> None:
+        super().__init__()
+        self.config = config
+        h = config.hidden_dim
+        self.feature_scale = float(feature_scale)
+        self.log_spread_offset = float(torch.log(torch.tensor(spread_scale)))
+        self.point = nn.Sequential(nn.Linear(4 * latent_dim + 3, h), nn.GELU(), nn.Linear(h, h), nn.GELU())
+        self.class_emb = nn.Embedding(num_classes, 2 * h) if num_classes else None
+        self.element = nn.Sequential(nn.Linear(4 * h, h), nn.GELU(), nn.Linear(h, h), nn.GELU())
+        self.choice = nn.Linear(h, config.num_candidates)
+        self.spread = nn.Sequential(nn.Linear(2 * h, h), nn.GELU(), nn.Linear(h, 1))
+
+    def forward(
+        self,
+        z: torch.Tensor,
+        correction: torch.Tensor,
+        element_mask: torch.Tensor,
+        point_mask: torch.Tensor,
+        element_class: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        b, n, p, _ = z.shape
+        pm = point_mask & element_mask[..., None]
+        s = self.feature_scale
+        size = correction.norm(dim=-1, keepdim=True) / s
+        along = torch.linspace(0.0, 1.0, p, dtype=z.dtype, device=z.device).expand(b, n, p)[..., None]
+        d1 = _first_difference(z, pm)
+        segments = (z[..., 1:, :] - z[..., :-1, :]).norm(dim=-1) * (pm[..., 1:] & pm[..., :-1]).to(z.dtype)
+        length = segments.sum(-1)[..., None, None].expand(b, n, p, 1)
+        feats = torch.cat([z, d1, correction / s, _second_difference(z, pm) / s, size, along, length], dim=-1)
+        h = self.point(feats.masked_fill(~pm[..., None], 0.0))
+        big = torch.finfo(h.dtype).max
+        pooled_max = h.masked_fill(~pm[..., None], -big).amax(2)
+        pooled_max = pooled_max.masked_fill(~pm.any(-1)[..., None], 0.0)
+        e = torch.cat([masked_mean(h, pm, dim=2), pooled_max], dim=-1)
+        if self.class_emb is not None and element_class is not None:
+            e = e + self.class_emb(element_class.clamp(0, self.class_emb.num_embeddings - 1))
+        scene = masked_mean(e, element_mask, dim=1)
+        e = self.element(torch.cat([e, scene[:, None].expand_as(e)], dim=-1))
+        logits = self.choice(e)
+        log_spread = self.spread(torch.cat([h, e[:, :, None].expand(b, n, p, -1)], dim=-1))
+        log_spread = rearrange(log_spread, "b n p 1 -> b n p") + self.log_spread_offset
+        return logits.masked_fill(~element_mask[..., None], 0.0), log_spread.masked_fill(~pm, 0.0)

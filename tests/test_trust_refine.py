@@ -1,0 +1,216 @@
+"""The trust head inside ``MapDiffusion``: elements judged clean come back exactly, an oracle gate
+reproduces the oracle refinement, and the head is trained without changing the denoiser."""
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mapdiffusion import DenoiserConfig, MapDiffusion, MapDiffusionConfig, TrustConfig, cartesian
+from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_ONLINE, SMOOTHED_REFINED
+from mapdiffusion.smoothing import whittaker_smooth
+
+
+def _model(kind="transformer", randomise=True, trust=True, seed=0, smoothing=0.0):
+    torch.manual_seed(seed)
+    model = MapDiffusion(
+        MapDiffusionConfig(
+            codec=cartesian(),
+            denoiser=DenoiserConfig(kind=kind, hidden_dim=32, depth=1, num_classes=3),
+            t_trunc=20,
+            trust=TrustConfig(hidden_dim=16, smoothing=smoothing) if trust else None,
+        )
+    )
+    if randomise:
+        with torch.no_grad():
+            for p in model.denoiser.parameters():
+                if p.abs().max() == 0:
+                    p.normal_(0, 0.05)
+    return model
+
+
+def _map(b=2, n=4, p=20, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(b, n, p, 2, generator=g) * 10
+
+
+def _choose(model, candidate):
+    """Make the head pick ``candidate`` for every element."""
+    with torch.no_grad():
+        model.trust.choice.weight.zero_()
+        model.trust.choice.bias.fill_(0.0)
+        model.trust.choice.bias[candidate] = 50.0
+
+
+@pytest.mark.parametrize("kind", ["unet1d", "transformer"])
+def test_a_fresh_model_with_a_trust_head_returns_its_input_bit_for_bit(kind):
+    model = _model(kind, randomise=False)
+    online = _map()
+    for steps in (1, 4):
+        out = model.refine(online, num_steps=steps)
+        assert torch.equal(out.refined, online)
+        assert out.trust.shape == (2, 4) and out.spread.shape == (2, 4, 20) and (out.spread > 0).all()
+
+
+@pytest.mark.parametrize("start", ["deterministic", "noised"])
+@pytest.mark.parametrize("steps", [1, 3])
+def test_elements_the_head_does_not_trust_come_back_exactly(start, steps):
+    model = _model()
+    online = _map()
+    _choose(model, ONLINE)
+    gen = torch.Generator().manual_seed(0)
+    out = model.refine(online, num_steps=steps, start=start, generator=gen)
+    assert torch.equal(out.refined, online) and not out.refined_elements.any()
+    sampled = model.sample(online, num_samples=3, generator=gen)
+    assert torch.equal(sampled.mean, online) and (sampled.spread == 0).all()
+    assert torch.equal(sampled.samples, online[None].expand_as(sampled.samples))
+    _choose(model, REFINED)
+    trusted = model.refine(online, num_steps=steps, start=start, generator=torch.Generator().manual_seed(0))
+    plain = _model(trust=False)  # the same denoiser weights, no head
+    plain.denoiser.load_state_dict(model.denoiser.state_dict())
+    ref = plain.refine(online, num_steps=steps, start=start, generator=torch.Generator().manual_seed(0))
+    assert trusted.refined_elements.all()
+    torch.testing.assert_close(trusted.refined, ref.refined, rtol=0, atol=1e-5)
+    assert not torch.equal(trusted.refined, online)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    keep=st.lists(st.booleans(), min_size=8, max_size=8),
+    steps=st.integers(1, 4),
+    start=st.sampled_from(["deterministic", "noised"]),
+)
+def test_an_oracle_gate_reproduces_the_oracle_refinement(keep, steps, start):
+    model = _model(trust=False)
+    online = _map()
+    oracle = torch.tensor(keep).view(2, 4)
+    gen = lambda: torch.Generator().manual_seed(1)  # noqa: E731
+    out = model.refine(online, num_steps=steps, start=start, generator=gen(), refine_elements=oracle)
+    assert torch.equal(out.refined[~oracle], online[~oracle])  # judged clean: exact, every step count
+    if steps == 1 and start == "deterministic":  # one step: every element saw the same input
+        full = model.refine(online, num_steps=1)
+        assert torch.equal(out.refined[oracle], full.refined[oracle])
+    assert torch.equal(out.refined_elements, oracle)
+
+
+def test_refine_elements_is_checked():
+    model = _model(trust=False)
+    with pytest.raises(ValueError, match=r"refine_elements must have shape \(B, N\) = \(2, 4\)"):
+        model.refine(_map(), refine_elements=torch.ones(2, 3, dtype=torch.bool))
+    with pytest.raises(TypeError, match="refine_elements must be a bool tensor"):
+        model.refine(_map(), refine_elements=torch.ones(2, 4))
+
+
+def test_the_trust_loss_never_reaches_the_denoiser():
+    online, target = _map(), _map(seed=1) * 0.05 + _map()
+    grads = []
+    for weight in (0.0, 1.0):
+        model = _model()
+        cls = torch.tensor([[0, 1, 2, 0], [2, 1, 0, 1]])
+        model.loss(
+            online, target, element_class=cls, generator=torch.Generator().manual_seed(0), trust_weight=weight
+        ).backward()
+        grads.append([p.grad.clone() for p in model.denoiser.parameters()])
+        head_grads = [p.grad for p in model.trust.parameters()]
+        if weight:
+            assert all(g is not None and g.abs().sum() > 0 for g in head_grads)
+    for a, b in zip(*grads):
+        assert torch.equal(a, b)
+
+
+def _choice_bias_gradient(model, online, target):
+    model.zero_grad()
+    model.loss(online, target, generator=torch.Generator().manual_seed(0), noise=False).backward()
+    return model.trust.choice.bias.grad
+
+
+def test_the_gate_learns_to_leave_a_correct_map_and_to_apply_a_good_correction(monkeypatch):
+    model = _model()
+    online = _map()
+    # a correct map and a denoiser that moves it: the head is pushed to return the online map
+    grad = _choice_bias_gradient(model, online, online)
+    assert grad[ONLINE] < 0 < grad[REFINED]
+    # a wrong map and an oracle denoiser that returns the truth: the head is pushed to refine
+    target = online + 0.5
+    z_target = model.codec.encode(target)
+    monkeypatch.setattr(model, "_x0_hat", lambda xs, t, *a, **k: z_target + 0 * xs)
+    grad = _choice_bias_gradient(model, online, target)
+    assert grad[REFINED] < 0 < grad[ONLINE]
+
+
+def test_the_spread_is_pushed_toward_the_error():
+    model = _model()
+    online = _map()
+    for offset, sign in ((30.0, -1), (0.0, 1)):  # far off: widen; exact and untouched: narrow
+        _choose(model, ONLINE)  # returns the online map, so the error is the offset
+        model.zero_grad()
+        loss = model.loss(online, online + offset, noise=False)
+        loss.backward()
+        assert sign * float(model.trust.spread[-1].bias.grad) > 0
+
+
+def test_tangent_term_sees_shape_not_a_rigid_offset():
+    model = _model(randomise=False, trust=False)
+    online = _map()
+    shifted = online + torch.tensor([1.0, -2.0])
+    kw = dict(noise=False)
+    assert float(model.loss(online, shifted, tangent_weight=1.0, **kw)) == pytest.approx(
+        float(model.loss(online, shifted, **kw)), rel=1e-6
+    )
+    rough = online + 0.5 * _map(seed=3) / 10
+    assert float(model.loss(online, rough, tangent_weight=1.0, **kw)) > 1.5 * float(
+        model.loss(online, rough, **kw)
+    )
+    with pytest.raises(ValueError, match="tangent_weight must be a finite number >= 0"):
+        model.loss(online, tangent_weight=-1.0)
+
+
+def test_checkpoint_round_trip_keeps_the_head(tmp_path):
+    model = _model()
+    with torch.no_grad():
+        for p in model.trust.parameters():
+            p.normal_(0, 0.1)
+    model.save(tmp_path / "m.safetensors")
+    loaded = MapDiffusion.load(tmp_path / "m.safetensors")
+    assert loaded.config.trust == model.config.trust
+    a, b = model.refine(_map()), loaded.refine(_map())
+    assert torch.equal(a.refined, b.refined) and torch.equal(a.spread, b.spread)
+
+
+@pytest.mark.parametrize("start", ["deterministic", "noised"])
+def test_smoothing_candidates_return_the_smoothed_online_map_or_refinement(start):
+    model = _model(smoothing=10.0)
+    online = _map()
+    pm = torch.ones(online.shape[:3], dtype=torch.bool)
+    gen = lambda: torch.Generator().manual_seed(2)  # noqa: E731
+    _choose(model, SMOOTHED_ONLINE)
+    out = model.refine(online, num_steps=2, start=start, generator=gen())
+    assert out.refined_elements.all() and (out.choice == SMOOTHED_ONLINE).all()
+    torch.testing.assert_close(out.refined, whittaker_smooth(online, pm, 10.0), rtol=0, atol=1e-4)
+    sampled = model.sample(online, num_samples=3, generator=gen())
+    assert (sampled.spread == 0).all()
+    torch.testing.assert_close(sampled.mean, out.refined, rtol=0, atol=1e-6)
+    _choose(model, REFINED)
+    plain = model.refine(online, num_steps=2, start=start, generator=gen()).refined
+    _choose(model, SMOOTHED_REFINED)
+    out = model.refine(online, num_steps=2, start=start, generator=gen())
+    torch.testing.assert_close(out.refined, whittaker_smooth(plain, pm, 10.0), rtol=0, atol=1e-4)
+
+
+def test_the_head_learns_to_smooth_a_jittered_map_it_cannot_refine():
+    model = _model(smoothing=10.0, randomise=False)  # the identity denoiser: refining changes nothing
+    g = torch.Generator().manual_seed(0)
+    line = torch.linspace(-20, 20, 20)
+    clean = torch.stack([line, 0.1 * line], -1).expand(8, 6, 20, 2).contiguous()
+    opt = torch.optim.Adam(model.trust.parameters(), lr=3e-3)
+    for _ in range(60):
+        jittered = clean + 0.5 * torch.randn(clean.shape, generator=g)
+        opt.zero_grad()
+        model.loss(jittered, clean, noise=False).backward()
+        opt.step()
+    jittered = clean + 0.5 * torch.randn(clean.shape, generator=g)
+    out = model.refine(jittered)
+    assert (out.choice == SMOOTHED_ONLINE).float().mean() > 0.9 or (
+        out.choice == SMOOTHED_REFINED
+    ).float().mean() > 0.9
+    assert (out.refined - clean).norm(dim=-1).mean() < 0.6 * (jittered - clean).norm(dim=-1).mean()
