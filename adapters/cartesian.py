@@ -59,7 +59,9 @@ class PolylineRefiner(nn.Module):
     * ``spread_as="keyword"``: as the extra keyword argument ``spread_key`` (``uncertainty=``), or
     * ``spread_as="channel"``: as a last channel, so the encoder sees ``(B, N, P, D + 1)``.
 
-    The spread costs ``num_samples`` more denoiser passes per call.
+    The spread costs ``num_samples`` more denoiser passes per call. A ``diffusion`` built with a
+    trust head (``MapDiffusionConfig(trust=...)``) hands on its predicted per-point error instead
+    (:attr:`~mapdiffusion.RefineOutput.spread`, trained against the actual error), at no extra cost.
 
     Args:
         encoder: the host encoder module instance; used as is.
@@ -131,7 +133,7 @@ class PolylineRefiner(nn.Module):
         Shapes:
             polylines: ``(B, N, P, D)``; element_mask: ``(B, N)``; point_mask: ``(B, N, P)``.
         """
-        refined = self.diffusion.refine(
+        out = self.diffusion.refine(
             polylines,
             element_mask,
             point_mask,
@@ -139,9 +141,11 @@ class PolylineRefiner(nn.Module):
             start=self.start,
             sampler=self.sampler,
             **refine_kwargs,
-        ).refined
-        spread = None
-        if self.pass_spread:
+        )
+        refined, spread = out.refined, None
+        if self.pass_spread and out.spread is not None:
+            spread = out.spread
+        elif self.pass_spread:
             spread = self.diffusion.sample(
                 polylines,
                 element_mask,

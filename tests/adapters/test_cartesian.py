@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch import nn
 
-from mapdiffusion import DenoiserConfig, MapDiffusion, MapDiffusionConfig, cartesian
+from mapdiffusion import DenoiserConfig, MapDiffusion, MapDiffusionConfig, TrustConfig, cartesian
 from mapdiffusion.adapters.cartesian import PolylineRefiner
 
 
@@ -112,6 +112,26 @@ def test_spread_is_passed_when_asked(spread_as):
     assert torch.equal(spread, expected.spread)
     valid = pm & em[..., None]
     assert (spread[valid] > 0).all() and (spread[~valid] == 0).all()
+
+
+def test_a_trust_head_hands_on_its_predicted_error_without_sampling():
+    torch.manual_seed(0)
+    diffusion = MapDiffusion(
+        MapDiffusionConfig(
+            codec=cartesian(),
+            denoiser=DenoiserConfig(kind="transformer", hidden_dim=16, depth=1),
+            trust=TrustConfig(hidden_dim=8),
+        )
+    )
+    polylines, em, pm = _maps()
+    model = PolylineRefiner(PolylineEncoder(), diffusion, pass_spread=True, num_samples=4)
+    calls = []
+    diffusion.denoiser.register_forward_hook(lambda *a: calls.append(1))
+    out = model.refine(polylines, em, pm)
+    assert len(calls) == 1  # the trust head judges the first pass; no samples are drawn
+    assert torch.equal(out.spread, diffusion.refine(polylines, em, pm).spread)
+    model(polylines, em, pm)
+    assert torch.equal(model.encoder.seen_uncertainty, out.spread)
 
 
 def test_spread_keyword_name_and_clash():
