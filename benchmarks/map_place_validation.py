@@ -26,10 +26,19 @@ import torch
 from mapdiffusion.bench import map_methods as mm
 from mapdiffusion.bench.map_bench import BenchConfig, choose_t_trunc
 from mapdiffusion.bench.map_data import build_patch_set, simulate, training_draws
-from mapdiffusion.bench.map_report import score
+from mapdiffusion.bench.map_report import coverage, score, spearman
 from mapdiffusion.data import discover_scenes, split_scenes
+from mapdiffusion.evaluation.baselines import Baseline, apply_baseline, tune_baseline
 
-CONDITIONS = ((1.0, "all"), (0.0, "all"), (1.0, "offset"), (1.0, "truncation"), (1.0, "jitter"))
+CONDITIONS = (
+    (1.0, "all"),
+    (0.0, "all"),
+    (1.0, "offset"),
+    (1.0, "rotation"),
+    (1.0, "bending"),
+    (1.0, "jitter"),
+    (1.0, "truncation"),
+)
 
 
 def movement_parts(before: np.ndarray, after: np.ndarray, valid: np.ndarray) -> dict:
@@ -70,6 +79,9 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=BenchConfig.lr, help="peak learning rate")
     parser.add_argument("--draws", type=int, default=BenchConfig.num_draws, help="online maps per patch")
     parser.add_argument("--clean", type=float, default=0.1, help="share of clean training draws")
+    parser.add_argument("--trust", nargs="+", type=int, default=[0], help="1: with a trust head")
+    parser.add_argument("--tangent", nargs="+", type=float, default=[0.0], help="tangent loss weights")
+    parser.add_argument("--smooth", nargs="+", type=int, default=[1], help="1: smoothing candidates (trust)")
     args = parser.parse_args()
     cfg = BenchConfig()
     refs = split_scenes(discover_scenes(args.data), "train", womd=False)
@@ -97,40 +109,89 @@ def main() -> None:
         return {"method": name, **out}
 
     rows = [scored("identity", lambda sim: sim.online)]
-    for steps in args.steps:
-        for k, ends in [(k, e) for k in args.neighbours for e in args.ends if k or not e]:
-            name = f"{args.core}/steps={steps}/neighbours={k}" + ("+tracks" if args.tracks and k else "")
-            name += f"/ends={ends}" if ends else ""
-            name += f"/rotate={args.rotate:g}" if args.rotate else ""
-            name += f"/clean={args.clean:g}" if args.clean != 0.1 else ""
-            name += f"/draws={args.draws}" if args.draws != cfg.num_draws else ""
-            name += f"/lr={args.lr:g}" if args.lr != cfg.lr else ""
-            name += f"/seed={args.seed}" if args.seed != cfg.seed else ""
-            method = mm.LearnedMethod(name, args.core, neighbours=k, tracks=args.tracks and k > 0, ends=ends)
-            torch.manual_seed(args.seed)  # the initial weights, as bench-map seeds them
-            model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth)
-            start = time.perf_counter()
-            mm.train_model(
+    tune_set = train.subset(np.arange(min(48, len(train))))
+    tune = simulate(tune_set, 1.0, seed=cfg.seed + 7, false_positive_rate=0.0)
+    nt = tune_set.gt.shape[1]
+    spline = tune_baseline(Baseline.SPLINE, tune.online[:, :nt], tune_set.gt, tune.joint)
+    smoothing = mm.choose_smoothing(tune.online[:, :nt], tune_set.gt, tune.joint)
+    print(f"smoothing candidates' λ (tuned on training maps): {smoothing:g}")
+    rows.append(
+        scored(
+            "smoothing spline",
+            lambda sim: apply_baseline("spline", sim.online, sim.online_mask, spline.best_value),
+        )
+    )
+    grid = [
+        (steps, k, ends, trust, tangent, smooth)
+        for steps in args.steps
+        for k in args.neighbours
+        for ends in args.ends
+        for trust in args.trust
+        for tangent in args.tangent
+        for smooth in (args.smooth if trust else [0])
+        if k or not ends
+    ]
+    for steps, k, ends, trust, tangent, smooth in grid:
+        name = f"{args.core}/steps={steps}/neighbours={k}" + ("+tracks" if args.tracks and k else "")
+        name += f"/ends={ends}" if ends else ""
+        name += f"/rotate={args.rotate:g}" if args.rotate else ""
+        name += f"/clean={args.clean:g}" if args.clean != 0.1 else ""
+        name += f"/draws={args.draws}" if args.draws != cfg.num_draws else ""
+        name += f"/lr={args.lr:g}" if args.lr != cfg.lr else ""
+        name += f"/seed={args.seed}" if args.seed != cfg.seed else ""
+        name += ("/trust+smooth" if smooth else "/trust") if trust else ""
+        name += f"/tangent={tangent:g}" if tangent else ""
+        method = mm.LearnedMethod(
+            name,
+            args.core,
+            neighbours=k,
+            tracks=args.tracks and k > 0,
+            ends=ends,
+            trust=bool(trust),
+            tangent_weight=tangent,
+        )
+        torch.manual_seed(args.seed)  # the initial weights, as bench-map seeds them
+        model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth, smoothing if smooth else 0.0)
+        start = time.perf_counter()
+        mm.train_model(
+            model,
+            method,
+            train,
+            online,
+            joint,
+            steps,
+            cfg.batch_size,
+            args.lr,
+            args.seed,
+            deterministic_fraction=cfg.deterministic_fraction,
+            rotation_deg=args.rotate,
+        )
+        seconds = time.perf_counter() - start
+
+        def refined(sim, model=model, method=method):
+            return mm.refine_set(
+                model, method, val, sim.online, sim.online_mask, sim.classes, "deterministic", 1
+            )
+
+        row = {**scored(method.name, refined), "train_s": seconds}
+        if trust:
+            sim = sims[(1.0, "all")]
+            pred, spread = mm.refine_set(
                 model,
                 method,
-                train,
-                online,
-                joint,
-                steps,
-                cfg.batch_size,
-                args.lr,
-                args.seed,
-                deterministic_fraction=cfg.deterministic_fraction,
-                rotation_deg=args.rotate,
+                val,
+                sim.online,
+                sim.online_mask,
+                sim.classes,
+                "deterministic",
+                1,
+                with_spread=True,
             )
-            seconds = time.perf_counter() - start
-
-            def refined(sim, model=model, method=method):
-                return mm.refine_set(
-                    model, method, val, sim.online, sim.online_mask, sim.classes, "deterministic", 1
-                )
-
-            rows.append({**scored(method.name, refined), "train_s": seconds})
+            err = np.linalg.norm(pred[:, :n] - val.gt, axis=-1)
+            valid = np.broadcast_to(sim.joint[..., None], err.shape)
+            row["spearman"] = spearman(spread[:, :n][valid], err[valid])
+            row["coverage_1sigma"], row["coverage_2sigma"] = coverage(spread[:, :n][valid], err[valid])
+        rows.append(row)
     print(f"train {len(train)} patches, validation {len(val)} patches ({', '.join(args.hold_out)})")
     heads = [f"{c[0]:g}/{c[1]}" for c in CONDITIONS]
     print(f"{'method':36s} " + " ".join(f"{h:>18s}" for h in heads) + "  moved@0")
@@ -140,6 +201,12 @@ def main() -> None:
             f"{r[h]['l2_m']:6.3f}/{r[h]['chamfer_m']:5.3f}/{r[h]['heading_deg']:5.1f}" for h in heads
         )
         print(f"{r['method']:36s} {cells}  {r['moved_at_0_m']:.3f}")
+    for r in rows:
+        if "spearman" in r:
+            print(
+                f"{r['method']}: Spearman(spread, error) {r['spearman']:.3f}, coverage 1σ "
+                f"{r['coverage_1sigma']:.3f} 2σ {r['coverage_2sigma']:.3f} (severity 1, all)"
+            )
     print(
         "\nmovement of a correct map (severity 0), m: along / across the element, ends / middle, element shift"
     )

@@ -35,7 +35,7 @@ from mapdiffusion.bench.map_data import (
     simulate,
     training_draws,
 )
-from mapdiffusion.bench.map_report import format_table, score, spearman
+from mapdiffusion.bench.map_report import coverage, format_table, score, spearman
 from mapdiffusion.data import SourceKind, discover_scenes, split_scenes
 from mapdiffusion.evaluation.baselines import Baseline, apply_baseline, tune_baseline
 from mapdiffusion.schedules import NoiseSchedule
@@ -154,8 +154,13 @@ def evaluate(
         args = (patches.gt, patches.mask, sim.joint, sim.online_mask, sim.classes, patches.classes)
         with_ap = (severity, component) in AP_CONDITIONS
 
-        def scored(pred, default_setting=True, args=args, with_ap=with_ap):
-            return score(pred, *args, with_ap=with_ap and default_setting)
+        def scored(pred, default_setting=True, args=args, with_ap=with_ap, sim=sim, severity=severity):
+            row = score(pred, *args, with_ap=with_ap and default_setting)
+            if severity == 0:  # how far a method moves a correct map (m per point)
+                n = patches.gt.shape[1]
+                moved = np.linalg.norm(pred[:, :n] - sim.online[:, :n], axis=-1)[sim.joint]
+                row["moved_clean_m"] = float(moved.mean()) if moved.size else float("nan")
+            return row
 
         rows.append({**base, "method": "identity", "start": None, "steps": None, **scored(sim.online)})
         for name, value in baselines.items():
@@ -173,26 +178,23 @@ def evaluate(
             for method, model in models.items():
                 if method.regression:
                     continue
-                mean, spread = mm.sample_spread(
-                    model,
-                    method,
-                    patches,
-                    sim.online,
-                    sim.online_mask,
-                    sim.classes,
-                    cfg.num_samples,
-                    1,
-                    seed=seed,
-                )
+                inputs = (model, method, patches, sim.online, sim.online_mask, sim.classes)
+                if method.trust:  # the head's predicted error of the map refine() returns
+                    mean, spread = mm.refine_set(*inputs, "deterministic", 1, seed=seed, with_spread=True)
+                else:
+                    mean, spread = mm.sample_spread(*inputs, cfg.num_samples, 1, seed=seed)
                 err = np.linalg.norm(mean[:, :n] - patches.gt, axis=-1)
                 valid = np.broadcast_to(sim.joint[..., None], err.shape)
+                cover = coverage(spread[:, :n][valid], err[valid])
                 rows.append(
                     {
                         **base,
                         "method": f"{method.name}:spread",
-                        "start": "noised",
+                        "start": "deterministic" if method.trust else "noised",
                         "steps": 1,
                         "spearman": spearman(spread[:, :n][valid], err[valid]),
+                        "coverage_1sigma": cover[0],
+                        "coverage_2sigma": cover[1],
                         "chamfer_m": None,
                         "l2_m": None,
                         "heading_deg": None,
@@ -358,5 +360,8 @@ def main(args) -> None:
         print(format_table(result["rows"], "extra"))
     spreads = [r for r in result["rows"] if "spearman" in r]
     for r in spreads:
-        print(f"[{r['split']}] {r['method']}: Spearman(spread, error) = {r['spearman']:.3f}")
+        print(
+            f"[{r['split']}] {r['method']}: Spearman(spread, error) = {r['spearman']:.3f}, "
+            f"coverage 1σ {r['coverage_1sigma']:.3f}, 2σ {r['coverage_2sigma']:.3f}"
+        )
     print(f"wrote {Path(args.out) / 'results.json'} and {Path(args.out) / 'refined.png'}")

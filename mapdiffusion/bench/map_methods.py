@@ -13,6 +13,8 @@ import torch
 
 from mapdiffusion import DenoiserConfig, MapDiffusion, MapDiffusionConfig, cartesian
 from mapdiffusion.bench.map_data import AGENT_DIM, HISTORY_STEPS, PatchSet, agent_polylines
+from mapdiffusion.denoisers.trust import TrustConfig
+from mapdiffusion.smoothing import whittaker_smooth
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +36,9 @@ class LearnedMethod:
         neighbours: ``DenoiserConfig.neighbours`` (0: the core reads no neighbour geometry).
         tracks: the neighbour layer also reads the vehicles' histories as context polylines.
         ends: ``DenoiserConfig.neighbour_ends`` (nearest endpoints of other elements per point).
+        trust: build a trust head (``MapDiffusionConfig.trust``): refine only the elements it
+            trusts, and predict each point's error.
+        tangent_weight: ``MapDiffusion.loss(tangent_weight=...)``.
     """
 
     name: str
@@ -43,9 +48,31 @@ class LearnedMethod:
     neighbours: int = 0
     tracks: bool = False
     ends: int = 0
+    trust: bool = False
+    tangent_weight: float = 0.0
 
 
-def build_model(method: LearnedMethod, t_trunc: int, hidden_dim: int, depth: int) -> MapDiffusion:
+SMOOTHING_GRID = (0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0)
+
+
+def choose_smoothing(online: np.ndarray, gt: np.ndarray, joint: np.ndarray) -> float:
+    """The ``λ`` of the trust head's smoothing candidates: the one of :data:`SMOOTHING_GRID` whose
+    smoothed online maps have the lowest per-point L2 (training maps only, like the baselines).
+
+    Shapes:
+        online, gt ``(B, N, P, 2)``; joint ``(B, N)``.
+    """
+    x = torch.as_tensor(online, dtype=torch.float64)
+    pm = torch.as_tensor(joint)[..., None].expand(x.shape[:3])
+    gt_t = torch.as_tensor(gt, dtype=torch.float64)
+    l2 = {lam: float((whittaker_smooth(x, pm, lam) - gt_t).norm(dim=-1)[pm].mean()) for lam in SMOOTHING_GRID}
+    return min(l2, key=l2.get)
+
+
+def build_model(
+    method: LearnedMethod, t_trunc: int, hidden_dim: int, depth: int, smoothing: float = 0.0
+) -> MapDiffusion:
+    """The refiner of ``method``; ``smoothing`` is the trust head's ``λ`` (trust methods only)."""
     cfg = MapDiffusionConfig(
         codec=cartesian(CODEC_SCALE),
         denoiser=DenoiserConfig(
@@ -62,6 +89,7 @@ def build_model(method: LearnedMethod, t_trunc: int, hidden_dim: int, depth: int
             context_polylines=method.tracks,
         ),
         t_trunc=t_trunc,
+        trust=TrustConfig(hidden_dim=hidden_dim, smoothing=smoothing) if method.trust else None,
     )
     return MapDiffusion(cfg)
 
@@ -166,6 +194,7 @@ def train_model(
             generator=gen,
             noise=not method.regression,
             deterministic_fraction=0.0 if method.regression else deterministic_fraction,
+            tangent_weight=method.tangent_weight,
             **kw,
         )
         opt.zero_grad(set_to_none=True)
@@ -228,13 +257,22 @@ def refine_set(
     num_steps: int,
     seed: int = 0,
     batch_size: int = 64,
-) -> np.ndarray:
-    """Refine every online map of a set (all slots, false positives included)."""
+    with_spread: bool = False,
+):
+    """Refine every online map of a set (all slots, false positives included).
+
+    Returns the refined maps, and with ``with_spread`` also the trust head's per-point spread
+    (m; the model needs a trust head).
+    """
     out = online.copy()
+    spread = np.zeros(online.shape[:-1], np.float32)
     gen = torch.Generator().manual_seed(seed)
     for sl, n, x, kw in _batch_inputs(method, patches, online, online_mask, classes, batch_size):
-        out[sl, :n] = model.refine(x, num_steps=num_steps, start=start, generator=gen, **kw).refined.numpy()
-    return out
+        res = model.refine(x, num_steps=num_steps, start=start, generator=gen, **kw)
+        out[sl, :n] = res.refined.numpy()
+        if with_spread:
+            spread[sl, :n] = res.spread.numpy()
+    return (out, spread) if with_spread else out
 
 
 @torch.no_grad()

@@ -66,6 +66,17 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
     return float(stats.spearmanr(a, b).statistic)
 
 
+def coverage(spread: np.ndarray, err: np.ndarray) -> tuple[float, float]:
+    """Shares of points whose error lies within one and two predicted spreads.
+
+    ``spread`` is an RMS error ``sqrt(E‖e‖²)`` (m), so a calibrated isotropic 2-D Gaussian error
+    gives ``1 - e^-1 ≈ 0.63`` and ``1 - e^-4 ≈ 0.98``.
+    """
+    if len(err) == 0:
+        return float("nan"), float("nan")
+    return float((err <= spread).mean()), float((err <= 2 * spread).mean())
+
+
 def _fmt(v, spec=".3f"):
     return "—" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 
