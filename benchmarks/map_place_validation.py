@@ -168,12 +168,29 @@ def main() -> None:
         )
         seconds = time.perf_counter() - start
 
-        def refined(sim, model=model, method=method):
-            return mm.refine_set(
-                model, method, val, sim.online, sim.online_mask, sim.classes, "deterministic", 1
+        picked: dict = {}
+
+        def refined(sim, model=model, method=method, picked=picked):
+            choices: list = []
+            out = mm.refine_set(
+                model,
+                method,
+                val,
+                sim.online,
+                sim.online_mask,
+                sim.classes,
+                "deterministic",
+                1,
+                choices=choices,
             )
+            if choices:
+                counts = np.bincount(choices, minlength=4) / len(choices)
+                picked[len(picked)] = [round(float(c), 3) for c in counts]
+            return out
 
         row = {**scored(method.name, refined), "train_s": seconds}
+        if picked:  # shares of online / refined / smoothed online / smoothed refinement per condition
+            row["choices"] = {f"{c[0]:g}/{c[1]}": picked[i] for i, c in enumerate(CONDITIONS)}
         if trust:
             sim = sims[(1.0, "all")]
             pred, spread = mm.refine_set(
@@ -207,6 +224,10 @@ def main() -> None:
                 f"{r['method']}: Spearman(spread, error) {r['spearman']:.3f}, coverage 1σ "
                 f"{r['coverage_1sigma']:.3f} 2σ {r['coverage_2sigma']:.3f} (severity 1, all)"
             )
+    for r in rows:
+        if "choices" in r:
+            print(f"{r['method']}: choices (online / refined / smoothed online / smoothed refined)")
+            print("   " + ", ".join(f"{k} {v}" for k, v in r["choices"].items()))
     print(
         "\nmovement of a correct map (severity 0), m: along / across the element, ends / middle, element shift"
     )

@@ -298,7 +298,8 @@ class MapDiffusion(nn.Module):
         return candidates.gather(2, index)[:, :, 0]
 
     def _trust_loss(self, x, z_online, z_target, target_x, masks) -> torch.Tensor:
-        """Choice: expected regret over the candidates. Spread: Gaussian NLL of the returned error."""
+        """Choice: expected regret (summed point and segment distances) over the candidates.
+        Spread: Gaussian NLL of the returned map's error."""
         element_mask, point_mask = masks[0], masks[1]
         with torch.no_grad():
             t = torch.full((x.shape[0],), self.truncation.t_trunc, dtype=torch.long, device=x.device)
@@ -306,7 +307,13 @@ class MapDiffusion(nn.Module):
             cands = self._candidates(z_online, x0, point_mask)
         logits, log_spread = self.trust(z_online, x0 - z_online, element_mask, point_mask, masks[4])
         pm = (point_mask & element_mask[..., None]).to(x.dtype)
-        err = (((cands - z_target[:, :, None]) ** 2).sum(-1) * pm[:, :, None]).sum(-1)
+        # per-point distance (not squared: a few far-off elements must not outvote many near ones)
+        # plus the distance between consecutive-point segments (tangents, so headings count too)
+        miss = cands - z_target[:, :, None]
+        seg = (pm[..., 1:] * pm[..., :-1])[:, :, None]
+        err = (miss.norm(dim=-1) * pm[:, :, None]).sum(-1) + (
+            torch.diff(miss, dim=-2).norm(dim=-1) * seg
+        ).sum(-1)
         best = err.min(-1, keepdim=True).values
         span = (err.max(-1).values - best[..., 0]) * element_mask.to(x.dtype)
         regret = (torch.softmax(logits, -1) * (err - best)).sum(-1) * element_mask.to(x.dtype)

@@ -51,11 +51,13 @@ METHODS = (
     mm.LearnedMethod("unet1d", "unet1d"),
     mm.LearnedMethod("transformer", "transformer"),
     mm.LearnedMethod("transformer+agents", "transformer", agents=True),
+    mm.LearnedMethod("unet1d+trust", "unet1d", trust=True),
 )
 
 
-QUALITY_METHODS = (mm.LearnedMethod("transformer+neighbours", "transformer", neighbours=8),)
-"""The refiner of the quality run: the Transformer reading its 8 nearest points on other elements."""
+QUALITY_METHODS = (mm.LearnedMethod("transformer+neighbours+trust", "transformer", neighbours=8, trust=True),)
+"""The refiner of the quality run: the Transformer reading its 8 nearest points on other elements,
+with a trust head that picks per element the online element, its refinement or either smoothed."""
 
 
 @dataclass(frozen=True)
@@ -249,9 +251,11 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         baselines[b.value] = res.best_value
         log.info("baseline %s tuned on train: %s = %g", b.value, res.parameter, res.best_value)
 
+    smoothing = mm.choose_smoothing(tune.online[:, :n], tune_set.gt, tune.joint)
+    log.info("trust heads' smoothing λ tuned on train: %g", smoothing)
     models, progress = {}, _progress()
     for method in cfg.methods:
-        model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth)
+        model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth, smoothing)
         mm.train_model(
             model,
             method,
@@ -292,7 +296,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         best.name,
     )
     ablation = replace(best, name=f"{best.name}:regression", regression=True)
-    model = mm.build_model(ablation, t_trunc, cfg.hidden_dim, cfg.depth)
+    model = mm.build_model(ablation, t_trunc, cfg.hidden_dim, cfg.depth, smoothing)
     mm.train_model(
         model, ablation, train, online, joint, cfg.ablation_steps, cfg.batch_size, cfg.lr, cfg.seed, progress
     )
@@ -313,6 +317,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         "t_trunc": t_trunc,
         "train_rms_latent_error": rms,
         "baseline_parameters": baselines,
+        "trust_smoothing": smoothing,
         "best_method": best.name,
         "validation_l2_m": {m.name: v for m, v in val_l2.items()},
         "num_patches": {"train": len(train), "test": len(test)},

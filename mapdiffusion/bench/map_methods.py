@@ -52,12 +52,13 @@ class LearnedMethod:
     tangent_weight: float = 0.0
 
 
-SMOOTHING_GRID = (0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0)
+SMOOTHING_GRID = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)
 
 
 def choose_smoothing(online: np.ndarray, gt: np.ndarray, joint: np.ndarray) -> float:
     """The ``λ`` of the trust head's smoothing candidates: the one of :data:`SMOOTHING_GRID` whose
-    smoothed online maps have the lowest per-point L2 (training maps only, like the baselines).
+    smoothed online maps have the lowest mean point distance plus mean segment distance to the
+    ground truth, the error the trust head judges candidates by (training maps only).
 
     Shapes:
         online, gt ``(B, N, P, 2)``; joint ``(B, N)``.
@@ -65,8 +66,14 @@ def choose_smoothing(online: np.ndarray, gt: np.ndarray, joint: np.ndarray) -> f
     x = torch.as_tensor(online, dtype=torch.float64)
     pm = torch.as_tensor(joint)[..., None].expand(x.shape[:3])
     gt_t = torch.as_tensor(gt, dtype=torch.float64)
-    l2 = {lam: float((whittaker_smooth(x, pm, lam) - gt_t).norm(dim=-1)[pm].mean()) for lam in SMOOTHING_GRID}
-    return min(l2, key=l2.get)
+
+    def error(lam: float) -> float:
+        miss = whittaker_smooth(x, pm, lam) - gt_t
+        seg = torch.diff(miss, dim=2).norm(dim=-1)[pm[..., 1:]].mean()
+        return float(miss.norm(dim=-1)[pm].mean() + seg)
+
+    errors = {lam: error(lam) for lam in SMOOTHING_GRID}
+    return min(errors, key=errors.get)
 
 
 def build_model(
@@ -258,11 +265,13 @@ def refine_set(
     seed: int = 0,
     batch_size: int = 64,
     with_spread: bool = False,
+    choices: list | None = None,
 ):
     """Refine every online map of a set (all slots, false positives included).
 
     Returns the refined maps, and with ``with_spread`` also the trust head's per-point spread
-    (m; the model needs a trust head).
+    (m; the model needs a trust head). ``choices``, when given, receives the trust head's choice
+    of each valid element (``CANDIDATES`` indices).
     """
     out = online.copy()
     spread = np.zeros(online.shape[:-1], np.float32)
@@ -272,6 +281,8 @@ def refine_set(
         out[sl, :n] = res.refined.numpy()
         if with_spread:
             spread[sl, :n] = res.spread.numpy()
+        if choices is not None and res.choice is not None:
+            choices.extend(res.choice[kw["element_mask"]].tolist())
     return (out, spread) if with_spread else out
 
 

@@ -14,8 +14,10 @@ the deterministic start, and returns
 
 It is trained beside the denoiser (see :meth:`~mapdiffusion.MapDiffusion.loss`) on detached
 inputs, so it learns to judge the denoiser without changing it: the choice by its expected regret
-(the probability it puts on each candidate times that candidate's excess squared error over the
-best one, so its most probable candidate minimises the expected error of the returned map), the
+(the probability it puts on each candidate times that candidate's excess error over the best
+one's, the error being the summed distance to the truth of its points and of its segments between
+consecutive points, so that headings count too; its most probable candidate minimises that
+expected error), the
 spread by the Gaussian negative log-likelihood of the error of the map actually returned.
 
 Permutation-equivariant across elements (pooling only), ordered along points.

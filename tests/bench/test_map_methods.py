@@ -97,3 +97,59 @@ def test_train_model_names_a_too_short_schedule():
     method = mm.LearnedMethod("t", "transformer")
     with pytest.raises(ValueError, match="steps must be >= 3"):
         mm.train_model(None, method, None, None, None, steps=2)
+
+
+def test_smoothing_is_chosen_by_point_and_segment_error_on_training_maps():
+    s = np.linspace(-20, 20, 20)
+    gt = np.stack([s, 0.05 * s], -1)[None, None].repeat(4, 1).astype(np.float32)
+    joint = np.ones((1, 4), bool)
+    assert mm.choose_smoothing(gt, gt, joint) == min(mm.SMOOTHING_GRID)  # a clean map: the least
+    jittered = gt + np.random.default_rng(0).normal(0, 0.5, gt.shape).astype(np.float32)
+    assert mm.choose_smoothing(jittered, gt, joint) >= 3.0
+
+
+def test_a_trust_method_trains_and_reports_its_spread_and_choices():
+    patches = _patches_with_agents()
+    method = mm.LearnedMethod("t", "unet1d", trust=True)
+    model = mm.build_model(method, 5, 16, 1, smoothing=3.0)
+    assert model.config.trust.smoothing == 3.0 and model.config.trust.num_candidates == 4
+    online, joint = patches.gt + 0.3, patches.mask
+    mm.train_model(model, method, patches, online, joint, steps=5, batch_size=2)
+    choices: list = []
+    out, spread = mm.refine_set(
+        model,
+        method,
+        patches,
+        online,
+        joint,
+        patches.classes,
+        "deterministic",
+        1,
+        with_spread=True,
+        choices=choices,
+    )
+    assert len(choices) == joint.sum() and set(choices) <= {0, 1, 2, 3}
+    assert (spread[joint] > 0).all() and (spread[~joint] == 0).all()
+    unchanged = np.array(choices) == 0
+    np.testing.assert_array_equal(out[joint][unchanged], online[joint][unchanged])
+
+
+def test_evaluate_reports_the_movement_of_a_correct_map_and_spread_coverage():
+    patches = _patches_with_agents()
+    plain, trust = mm.LearnedMethod("u", "unet1d"), mm.LearnedMethod("t", "unet1d", trust=True)
+    models = {m: mm.build_model(m, 5, 16, 1, smoothing=3.0) for m in (plain, trust)}
+    with torch.no_grad():  # a plain refiner that moves every map
+        for p in models[plain].denoiser.parameters():
+            if p.abs().max() == 0:
+                p.normal_(0, 0.05)
+    rows = map_bench.evaluate("test", patches, models, {}, 5, BenchConfig.quick(), seed=0)
+    clean = {
+        r["method"]: r for r in rows if r["severity"] == 0 and "spearman" not in r and r["steps"] in (None, 1)
+    }
+    assert clean["identity"]["moved_clean_m"] == 0.0
+    assert clean["u"]["moved_clean_m"] > 0.01
+    assert all("moved_clean_m" not in r for r in rows if r["severity"] != 0)
+    spreads = {r["method"]: r for r in rows if "spearman" in r}
+    assert set(spreads) == {"u:spread", "t:spread"} and spreads["t:spread"]["start"] == "deterministic"
+    for r in spreads.values():
+        assert 0.0 <= r["coverage_1sigma"] <= r["coverage_2sigma"] <= 1.0
