@@ -206,8 +206,10 @@ class MapDiffusion(nn.Module):
         headings cost more than the point error alone says.
 
         A model with a trust head also trains it, with weight ``trust_weight``, on the correction
-        the denoiser proposes at the deterministic start (a no-grad pass, so the head learns to
-        judge the denoiser without changing it; see :mod:`mapdiffusion.denoisers.trust`).
+        the denoiser proposes at the deterministic start, detached, so the head learns to judge the
+        denoiser without changing it (see :mod:`mapdiffusion.denoisers.trust`). It judges the
+        scenes given the deterministic start in this pass; with none (``deterministic_fraction=0``
+        or none drawn) it runs one more no-grad pass at that start for all of them.
 
         Returns:
             A scalar tensor (0 with a gradient path when no point is valid).
@@ -235,6 +237,7 @@ class MapDiffusion(nn.Module):
             check_finite("target", target, point_mask)
             z_target = self.codec.encode(target.masked_fill(~point_mask[..., None], 0.0))
         b = x.shape[0]
+        start = None  # the scenes given the deterministic start, whose x̂_0 the trust head can judge
         if noise:
             t = self.truncation.training_timesteps(b, generator=generator, device=x.device)
             eps = torch.randn(z_online.shape, generator=generator, dtype=x.dtype).to(x.device)
@@ -247,6 +250,7 @@ class MapDiffusion(nn.Module):
         else:
             t = torch.full((b,), self.truncation.t_trunc, dtype=torch.long, device=x.device)
             x_scaled = z_online
+            start = torch.ones(b, dtype=torch.bool, device=x.device)
         ctx = self._context(context_polylines, context_mask, b)
         x0_hat = self._x0_hat(x_scaled, t, element_mask, point_mask, cond, cond_mask, element_class, *ctx)
         ab = self.schedule.alpha_bar(t, like=z_online)
@@ -262,7 +266,14 @@ class MapDiffusion(nn.Module):
         if self.trust is not None and trust_weight > 0:
             masks = (element_mask, point_mask, cond, cond_mask, element_class, *ctx)
             target_x = x if target is None else target.masked_fill(~point_mask[..., None], 0.0)
-            total = total + trust_weight * self._trust_loss(x, z_online, z_target, target_x, masks)
+            if start is not None and bool(start.any()):  # judge those scenes' x̂_0: no extra pass
+                rows = lambda a: None if a is None else a[start]  # noqa: E731
+                inputs = (rows(x), rows(z_online), rows(z_target), rows(target_x))
+                masks = tuple(rows(a) for a in masks)
+                trust = self._trust_loss(*inputs, masks, x0_hat[start].detach())
+            else:
+                trust = self._trust_loss(x, z_online, z_target, target_x, masks)
+            total = total + trust_weight * trust
         return total
 
     def _reduce(self, err: torch.Tensor, mask: torch.Tensor, batch: int) -> torch.Tensor:
@@ -297,13 +308,15 @@ class MapDiffusion(nn.Module):
         index = choice[:, :, None, None, None].expand(-1, -1, 1, *candidates.shape[3:])
         return candidates.gather(2, index)[:, :, 0]
 
-    def _trust_loss(self, x, z_online, z_target, target_x, masks) -> torch.Tensor:
+    def _trust_loss(self, x, z_online, z_target, target_x, masks, x0=None) -> torch.Tensor:
         """Choice: expected regret (summed point and segment distances) over the candidates.
-        Spread: Gaussian NLL of the returned map's error."""
+        Spread: Gaussian NLL of the returned map's error. ``x0``: the deterministic start's
+        ``x̂_0`` when the caller has it (detached), else it is computed here without a graph."""
         element_mask, point_mask = masks[0], masks[1]
         with torch.no_grad():
-            t = torch.full((x.shape[0],), self.truncation.t_trunc, dtype=torch.long, device=x.device)
-            x0 = self._x0_hat(z_online, t, *masks)
+            if x0 is None:
+                t = torch.full((x.shape[0],), self.truncation.t_trunc, dtype=torch.long, device=x.device)
+                x0 = self._x0_hat(z_online, t, *masks)
             cands = self._candidates(z_online, x0, point_mask)
         logits, log_spread = self.trust(z_online, x0 - z_online, element_mask, point_mask, masks[4])
         pm = (point_mask & element_mask[..., None]).to(x.dtype)

@@ -214,3 +214,25 @@ def test_the_head_learns_to_smooth_a_jittered_map_it_cannot_refine():
         out.choice == SMOOTHED_REFINED
     ).float().mean() > 0.9
     assert (out.refined - clean).norm(dim=-1).mean() < 0.6 * (jittered - clean).norm(dim=-1).mean()
+
+
+def test_the_trust_loss_reuses_the_deterministic_start_of_the_pass_and_matches_a_separate_pass():
+    model = _model()
+    online, target = _map(), _map() + 0.3 * _map(seed=4) / 10
+
+    def trust_part(**kw):
+        with torch.no_grad():
+            parts = [
+                float(
+                    model.loss(
+                        online, target, generator=torch.Generator().manual_seed(0), trust_weight=w, **kw
+                    )
+                )
+                for w in (0.0, 1.0)
+            ]
+        return parts[1] - parts[0]
+
+    separate = trust_part()  # every scene noised: the head judges a separate no-grad pass
+    reused = trust_part(noise=False)  # every scene at the deterministic start: judged in the pass
+    mixed_all = trust_part(deterministic_fraction=1.0)
+    assert separate == pytest.approx(reused, rel=1e-5) and reused == pytest.approx(mixed_all, rel=1e-5)
