@@ -227,10 +227,10 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
     )
     if womd:
         log.info("WOMD training scenes (%d):", len(womd))
-        extra = build_patch_set(
+        womd_patches = build_patch_set(
             womd, cache, max_patches_per_scene=cfg.max_womd_patches_per_scene, seed=cfg.seed
         )
-        train = concatenate_patch_sets([train, extra])
+        train = concatenate_patch_sets([train, womd_patches])
     log.info("test scenes:")
     test = build_patch_set(
         split_scenes(refs, "test", womd=False),
@@ -238,6 +238,15 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         max_patches_per_scene=cfg.max_test_patches_per_scene,
         seed=cfg.seed,
     )
+    extra = None
+    if test_data is not None:  # built before any training, so a folder without patches fails fast
+        log.info("extra scenes (%s):", test_data)
+        extra = build_patch_set(
+            discover_scenes(test_data),
+            cache,
+            max_patches_per_scene=cfg.max_test_patches_per_scene,
+            seed=cfg.seed,
+        )
     t_trunc, rms = choose_t_trunc(train, cfg.seed)
     log.info("t_trunc = %d (training online maps' RMS latent error %.4f at severity 1)", t_trunc, rms)
 
@@ -303,12 +312,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
     models[ablation] = model
 
     rows = evaluate("test", test, models, baselines, t_trunc, cfg, seed=10_000)
-    if test_data is not None:
-        extra_refs = discover_scenes(test_data)
-        log.info("extra scenes (%s):", test_data)
-        extra = build_patch_set(
-            extra_refs, cache, max_patches_per_scene=cfg.max_test_patches_per_scene, seed=cfg.seed
-        )
+    if extra is not None:
         rows += evaluate("extra", extra, models, baselines, t_trunc, cfg, seed=20_000)
 
     _figure(out / "refined.png", test, models[best], best, seed=10_000 + 2 * 101)
