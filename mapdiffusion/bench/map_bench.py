@@ -62,11 +62,12 @@ with a trust head that picks per element the online element, its refinement or e
 
 @dataclass(frozen=True)
 class BenchConfig:
-    """Budget of a run on 2 cores: ``quick()`` under 2 minutes, the default about 10 (limit: 3 and 15).
+    """Budget of a run on 2 cores: ``quick()`` under 2 minutes, the default about 13 (limit: 3 and 15).
 
     ``quality()`` is no part of that budget: one refiner with the neighbour layer, trained 6× longer
     on 8 error draws per patch (chosen on place-held-out validation,
-    ``benchmarks/map_place_validation.py``), with its regression twin; about 25 minutes.
+    ``benchmarks/map_place_validation.py``), with a trust head, and its regression twin; about 26
+    minutes.
     """
 
     train_steps: int = 600
