@@ -343,12 +343,15 @@ class MapDiffusion(nn.Module):
     # ------------------------------------------------------------------ inference
     def _sample_latent(self, x_start, num_steps, sampler, eta, generator, masks, hold=None, first=None):
         """Walk the grid from ``x_start``. Elements outside ``hold`` (``(B, N)``, refined ones
-        True) predict their own state, so they stay where they are; ``first`` is the already
-        computed ``x̂_0`` of the first step."""
+        True) are shown to the network at their start state at every step and predict it, so with
+        deterministic DDIM they stay put; a stochastic sampler's noise moves only the sampler's copy,
+        which nothing reads. ``first`` is the already computed ``x̂_0`` of the first step."""
         grid = self.truncation.inference_timesteps(num_steps)
         pending = [] if first is None else [first]
 
         def denoise(xs, t):
+            if hold is not None:
+                xs = torch.where(hold[..., None, None], xs, x_start)
             x0 = pending.pop() if pending else self._x0_hat(xs, t, *masks)
             return x0 if hold is None else torch.where(hold[..., None, None], x0, xs)
 
@@ -391,7 +394,7 @@ class MapDiffusion(nn.Module):
 
         With a trust head (``MapDiffusionConfig(trust=...)``) the head judges the correction the
         denoiser proposes at the deterministic start: the elements it trusts are refined, the
-        others hold their state through every step and are returned exactly.
+        others are shown to the network at their start state at every step and returned exactly.
         """
         x, element_mask, point_mask = self._prepare("online", online, element_mask, point_mask)
         if start not in ("deterministic", "noised"):

@@ -101,14 +101,20 @@ def test_refine_elements_is_checked():
         model.refine(_map(), refine_elements=torch.ones(2, 4))
 
 
-def test_the_trust_loss_never_reaches_the_denoiser():
+@pytest.mark.parametrize("kw", [{}, {"noise": False}, {"deterministic_fraction": 0.5}])
+def test_the_trust_loss_never_reaches_the_denoiser(kw):
     online, target = _map(), _map(seed=1) * 0.05 + _map()
     grads = []
     for weight in (0.0, 1.0):
         model = _model()
         cls = torch.tensor([[0, 1, 2, 0], [2, 1, 0, 1]])
         model.loss(
-            online, target, element_class=cls, generator=torch.Generator().manual_seed(0), trust_weight=weight
+            online,
+            target,
+            element_class=cls,
+            generator=torch.Generator().manual_seed(0),
+            trust_weight=weight,
+            **kw,
         ).backward()
         grads.append([p.grad.clone() for p in model.denoiser.parameters()])
         head_grads = [p.grad for p in model.trust.parameters()]
@@ -236,3 +242,24 @@ def test_the_trust_loss_reuses_the_deterministic_start_of_the_pass_and_matches_a
     reused = trust_part(noise=False)  # every scene at the deterministic start: judged in the pass
     mixed_all = trust_part(deterministic_fraction=1.0)
     assert separate == pytest.approx(reused, rel=1e-5) and reused == pytest.approx(mixed_all, rel=1e-5)
+
+
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+def test_held_elements_are_shown_to_the_network_at_their_start_at_every_step(sampler, monkeypatch):
+    model = _model(trust=False)
+    online = _map()
+    z = model.codec.encode(online)
+    x_start = z + model.noise_scale() * torch.randn(z.shape, generator=torch.Generator().manual_seed(0))
+    hold = torch.tensor([[True, False, True, False], [False, False, True, True]])
+    masks = (torch.ones(2, 4, dtype=torch.bool), torch.ones(2, 4, 20, dtype=torch.bool), None, None, None)
+    seen, x0_hat = [], model._x0_hat
+    monkeypatch.setattr(model, "_x0_hat", lambda xs, t, *a: seen.append(xs) or x0_hat(xs, t, *a))
+    with torch.no_grad():
+        out = model._sample_latent(x_start, 4, sampler, 0.0, torch.Generator().manual_seed(1), masks, hold)
+    assert len(seen) == 4
+    for xs in seen:
+        assert torch.equal(xs[~hold], x_start[~hold])
+    if sampler == "ddim":  # deterministic: the walk itself never moves them
+        for state in out.trajectory:
+            assert torch.equal(state[~hold], x_start[~hold])
+    assert not torch.equal(out.sample[hold], x_start[hold])
