@@ -41,6 +41,7 @@ Freshly built refiners leave the encoder's outputs bit for bit unchanged, and so
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
@@ -70,7 +71,7 @@ from .qcnet_relations import (
     polar_order,
     pt2pl_relation,
 )
-from .qcnet_stages import default_diffusion, validate_stage
+from .qcnet_stages import default_diffusion, scale_advice, validate_stage
 
 STAGES = ("cart", "pt2pl", "pl2pl")
 
@@ -178,6 +179,7 @@ class QCNetMapDiffusion(nn.Module):
         self._data: HeteroData | None = None
         self._pl2pl_edges: torch.Tensor | None = None
         self._hooks: list = []
+        self._scale_checked: set[str] = set()
         if self.stages:
             self._hooks.append(encoder.register_forward_pre_hook(self._enter, with_kwargs=True))
             self._hooks.append(encoder.register_forward_hook(self._leave, always_call=True))
@@ -245,6 +247,12 @@ class QCNetMapDiffusion(nn.Module):
         if layout.num_rows == 0 or 0 in layout.shape:
             return rows
         padded = layout.gather(self._codec_order(stage, rows))
+        if stage not in self._scale_checked:  # once per stage: does the codec's scale fit the rows?
+            self._scale_checked.add(stage)
+            valid = layout.point_mask & layout.element_mask[..., None]
+            advice = scale_advice(stage, self.diffusion[stage].codec, padded, valid)
+            if advice is not None:
+                warnings.warn(advice, UserWarning, stacklevel=2)
         out = self.diffusion[stage].refine(
             padded,
             layout.element_mask,

@@ -14,6 +14,8 @@ cart       ``[x, y, (z,) (orientation)]``              Cartesian scales, orienta
 
 from __future__ import annotations
 
+import torch
+
 from mapdiffusion.codecs import FeatureCodec, polar
 from mapdiffusion.config import MapDiffusionConfig
 from mapdiffusion.denoisers import DenoiserConfig
@@ -137,3 +139,39 @@ def validate_stage(stage: str, diffusion: object, input_dim: int) -> None:
             f"(input_dim {input_dim}) or those plus an orientation angle channel (input_dim "
             f"{input_dim + 1}, angle_dims=({input_dim},)), got {codec}"
         )
+
+
+SCALE_LIMIT = 2.0
+"""A row is far outside its codec's range when a linear channel exceeds this many codec scales."""
+_SCALE_KEYWORD = {"pt2pl": "distance_scale", "pl2pl": "distance_scale", "cart": "position_scale"}
+
+
+def scale_advice(stage: str, codec: FeatureCodec, rows: torch.Tensor, valid: torch.Tensor) -> str | None:
+    """A warning when most of a stage's rows lie far outside its codec's range, else ``None``.
+
+    The noise level ``t_trunc`` stands for, and what the docs say a setting means, both assume
+    rows of about unit size in the codec's latent; a whole log map in the 60 m × 30 m crop's
+    Cartesian scale is not. The advice names the stage and a scale per linear channel: the 90th
+    percentile of ``|value|``, rounded up to two significant figures.
+
+    Shapes:
+        rows ``(B, N, P, D)`` in the codec's channel order; valid ``(B, N, P)``.
+    """
+    lin = list(codec.linear_dims)
+    if not lin or not bool(valid.any()):
+        return None
+    values = rows.detach()[valid][:, lin].abs().to(torch.float64)
+    scale = torch.tensor(codec.scale, dtype=values.dtype, device=values.device)
+    far = float(((values / scale) > SCALE_LIMIT).any(-1).to(torch.float64).mean())
+    if far <= 0.5:
+        return None
+    if len(values) > 100_000:  # a quantile over a large map: a fixed, evenly spaced subset
+        values = values[:: len(values) // 100_000 + 1]
+    q = torch.quantile(values, 0.9, dim=0).tolist()
+    suggested = tuple(float(f"{max(v, 1e-3):.2g}") for v in q)
+    return (
+        f"{stage}: {far:.0%} of the rows lie more than {SCALE_LIMIT:g}x outside the codec's scale "
+        f"{codec.scale}, so its noise levels mean something else than the docs say; "
+        f"a scale of about {suggested} (the 90th percentile of |value| per linear channel) puts 90 % "
+        f"of them inside [-1, 1]: default_diffusion('{stage}', ..., {_SCALE_KEYWORD[stage]}=...)"
+    )

@@ -409,3 +409,37 @@ def test_with_ground_truth_needs_a_one_to_one_map():
     data = with_ground_truth(gt, gt)
     for node, key in GT_KEYS:
         assert torch.equal(data[node][key], gt[node][key.removeprefix("gt_")])
+
+
+def test_a_codec_scale_that_puts_most_rows_far_outside_warns_once_naming_stage_and_scale():
+    import warnings
+
+    data, _ = make_batch()
+    tiny = default_diffusion("cart", 2, position_scale=(1.0, 1.0), **REFINER)
+    handle = wrap_map_encoder(make_encoder(), {"cart": tiny}, stages=["cart"])
+    with pytest.warns(
+        UserWarning, match=r"cart: \d+% of the rows lie more than 2x outside .*position_scale="
+    ):
+        handle.encoder(data)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        handle.encoder(data)  # once per stage and handle
+    handle.remove()
+    fits = default_diffusion("cart", 2, position_scale=(100.0, 100.0), **REFINER)
+    handle = wrap_map_encoder(make_encoder(), {"cart": fits}, stages=["cart"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        handle.encoder(data)
+    handle.remove()
+
+
+def test_scale_advice_suggests_the_90th_percentile():
+    from mapdiffusion.adapters.qcnet_stages import scale_advice, stage_codec
+
+    rows = torch.zeros(1, 1, 10, 3)
+    rows[0, 0, :, 0] = torch.arange(1.0, 11.0) * 100  # x: 100 .. 1000 m
+    rows[0, 0, :, 1] = 5.0
+    valid = torch.ones(1, 1, 10, dtype=torch.bool)
+    advice = scale_advice("cart", stage_codec("cart", 2), rows, valid)
+    assert "(910.0, 5.0)" in advice and "(30.0, 15.0)" in advice
+    assert scale_advice("cart", stage_codec("cart", 2, position_scale=(1000.0, 10.0)), rows, valid) is None
