@@ -9,7 +9,14 @@ import torch
 from torch import nn
 
 from mapdiffusion import samplers
-from mapdiffusion._validation import check_context, check_finite, check_same, check_tensor, resolve_masks
+from mapdiffusion._validation import (
+    check_context,
+    check_finite,
+    check_mask,
+    check_same,
+    check_tensor,
+    resolve_masks,
+)
 from mapdiffusion.config import MapDiffusionConfig
 from mapdiffusion.denoisers import build_denoiser
 from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_REFINED, TrustHead
@@ -282,11 +289,15 @@ class MapDiffusion(nn.Module):
             return err.sum() / max(batch, 1)
         return err.sum() / mask.sum().clamp(min=1)
 
+    def _x0_at_start(self, z: torch.Tensor, masks: tuple) -> torch.Tensor:
+        """``x̂_0`` of the deterministic start: the online latent itself, labelled ``t_trunc``."""
+        t = torch.full((z.shape[0],), self.truncation.t_trunc, dtype=torch.long, device=z.device)
+        return self._x0_hat(z, t, *masks)
+
     def _judge(self, z: torch.Tensor, masks: tuple):
         """The first-step ``x̂_0`` at the deterministic start and the trust head's verdict on it:
         ``(x̂_0, logits (B, N, C), log_spread (B, N, P))``."""
-        t = torch.full((z.shape[0],), self.truncation.t_trunc, dtype=torch.long, device=z.device)
-        x0 = self._x0_hat(z, t, *masks)
+        x0 = self._x0_at_start(z, masks)
         logits, log_spread = self.trust(z, x0 - z, masks[0], masks[1], masks[4])
         return x0, logits, log_spread
 
@@ -315,8 +326,7 @@ class MapDiffusion(nn.Module):
         element_mask, point_mask = masks[0], masks[1]
         with torch.no_grad():
             if x0 is None:
-                t = torch.full((x.shape[0],), self.truncation.t_trunc, dtype=torch.long, device=x.device)
-                x0 = self._x0_hat(z_online, t, *masks)
+                x0 = self._x0_at_start(z_online, masks)
             cands = self._candidates(z_online, x0, point_mask)
         logits, log_spread = self.trust(z_online, x0 - z_online, element_mask, point_mask, masks[4])
         pm = (point_mask & element_mask[..., None]).to(x.dtype)
@@ -399,7 +409,10 @@ class MapDiffusion(nn.Module):
         x, element_mask, point_mask = self._prepare("online", online, element_mask, point_mask)
         if start not in ("deterministic", "noised"):
             raise ValueError(f"start must be 'deterministic' or 'noised', got {start!r}")
-        hold = self._check_refine_elements(refine_elements, element_mask)
+        hold = None
+        if refine_elements is not None:
+            shape, device = tuple(element_mask.shape), element_mask.device
+            hold = check_mask("refine_elements", refine_elements, shape, "(B, N)", device) & element_mask
         z = self.codec.encode(x)
         if x.shape[1] == 0:
             return RefineOutput(online.clone(), self.truncation.inference_timesteps(num_steps))
@@ -432,20 +445,6 @@ class MapDiffusion(nn.Module):
             changed = choice != ONLINE
             refined = torch.where(changed[..., None, None], refined, online)
         return RefineOutput(refined, out.timesteps, changed, trust, spread, choice)
-
-    def _check_refine_elements(self, refine_elements, element_mask):
-        if refine_elements is None:
-            return None
-        if not isinstance(refine_elements, torch.Tensor) or refine_elements.dtype != torch.bool:
-            raise TypeError(
-                f"refine_elements must be a bool tensor of shape (B, N), got {refine_elements!r:.80}"
-            )
-        if refine_elements.shape != element_mask.shape:
-            raise ValueError(
-                f"refine_elements must have shape (B, N) = {tuple(element_mask.shape)}, "
-                f"got {tuple(refine_elements.shape)}"
-            )
-        return refine_elements.to(element_mask.device) & element_mask
 
     def sample(
         self,
@@ -482,23 +481,22 @@ class MapDiffusion(nn.Module):
             grid = self.truncation.inference_timesteps(num_steps)
             empty = online.new_zeros(online.shape[:3])
             return SampleOutput(online[None].repeat(k, 1, 1, 1, 1), online.clone(), empty, grid)
+        z_single = self.codec.encode(x)
         hold = choice = None
         if self.trust is not None:
             single = (element_mask, point_mask, cond, cond_mask, element_class, *ctx)
-            _, logits, _ = self._judge(self.codec.encode(x), single)
+            _, logits, _ = self._judge(z_single, single)
             choice = rep(logits.argmax(-1).masked_fill(~element_mask, ONLINE))
             hold = (choice == REFINED) | (choice == SMOOTHED_REFINED)
         out = self._sample_latent(
             z + self.noise_scale() * eps, num_steps, sampler, eta, generator, masks, hold
         )
         final = out.sample
-        if choice is not None:
-            final = self._pick(
-                self._candidates(z, torch.where(hold[..., None, None], out.sample, z), masks[1]), choice
-            )
+        if choice is not None:  # held elements pick a candidate built from z alone
+            final = self._pick(self._candidates(z, out.sample, masks[1]), choice)
         samples = self.codec.apply_refinement(xk, z, final).reshape(k, b, *x.shape[1:])
         z_mean = final.reshape(k, b, *z.shape[1:]).mean(0)
-        mean = self.codec.apply_refinement(x, self.codec.encode(x), z_mean)
+        mean = self.codec.apply_refinement(x, z_single, z_mean)
         lin = list(self.codec.linear_dims)
         spread = ((samples - mean[None])[..., lin] ** 2).sum(-1).mean(0).sqrt()
         valid = point_mask[..., None]

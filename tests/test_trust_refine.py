@@ -97,7 +97,7 @@ def test_refine_elements_is_checked():
     model = _model(trust=False)
     with pytest.raises(ValueError, match=r"refine_elements must have shape \(B, N\) = \(2, 4\)"):
         model.refine(_map(), refine_elements=torch.ones(2, 3, dtype=torch.bool))
-    with pytest.raises(TypeError, match="refine_elements must be a bool tensor"):
+    with pytest.raises(TypeError, match="refine_elements must have dtype torch.bool"):
         model.refine(_map(), refine_elements=torch.ones(2, 4))
 
 
