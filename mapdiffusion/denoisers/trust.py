@@ -87,10 +87,10 @@ def _second_difference(z: torch.Tensor, point_mask: torch.Tensor) -> torch.Tenso
 
 
 class TrustHead(nn.Module):
-    """Gate and spread from the online latent and the proposed correction.
+    """Candidate logits and spread from the online latent and the proposed correction.
 
     Args:
-        config: its width and threshold.
+        config: its width and smoothing (which sets the number of candidates).
         latent_dim: ``D`` of the latent.
         num_classes: element classes embedded (0: none).
         feature_scale: latent length that maps to 1 in its inputs (the noise scale at
@@ -131,8 +131,7 @@ class TrustHead(nn.Module):
         size = correction.norm(dim=-1, keepdim=True) / s
         along = torch.linspace(0.0, 1.0, p, dtype=z.dtype, device=z.device).expand(b, n, p)[..., None]
         d1 = _first_difference(z, pm)
-        segments = (z[..., 1:, :] - z[..., :-1, :]).norm(dim=-1) * (pm[..., 1:] & pm[..., :-1]).to(z.dtype)
-        length = segments.sum(-1)[..., None, None].expand(b, n, p, 1)
+        length = d1[..., :-1, :].norm(dim=-1).sum(-1)[..., None, None].expand(b, n, p, 1)
         feats = torch.cat([z, d1, correction / s, _second_difference(z, pm) / s, size, along, length], dim=-1)
         h = self.point(feats.masked_fill(~pm[..., None], 0.0))
         big = torch.finfo(h.dtype).max
