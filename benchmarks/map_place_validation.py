@@ -168,7 +168,7 @@ def main() -> None:
         )
         seconds = time.perf_counter() - start
 
-        picked: dict = {}
+        picked: dict = {}  # per condition: shares of each candidate, and (trust) the spread
 
         def refined(sim, model=model, method=method, picked=picked):
             choices: list = []
@@ -181,29 +181,18 @@ def main() -> None:
                 sim.classes,
                 "deterministic",
                 1,
+                with_spread=method.trust,
                 choices=choices,
             )
-            if choices:
-                counts = np.bincount(choices, minlength=4) / len(choices)
-                picked[len(picked)] = [round(float(c), 3) for c in counts]
+            out, spread = out if method.trust else (out, None)
+            counts = np.bincount(choices, minlength=4) / max(len(choices), 1)
+            picked[len(picked)] = ([round(float(c), 3) for c in counts], out, spread)
             return out
 
         row = {**scored(method.name, refined), "train_s": seconds}
-        if picked:  # shares of online / refined / smoothed online / smoothed refinement per condition
-            row["choices"] = {f"{c[0]:g}/{c[1]}": picked[i] for i, c in enumerate(CONDITIONS)}
-        if trust:
-            sim = sims[(1.0, "all")]
-            pred, spread = mm.refine_set(
-                model,
-                method,
-                val,
-                sim.online,
-                sim.online_mask,
-                sim.classes,
-                "deterministic",
-                1,
-                with_spread=True,
-            )
+        if trust:  # CONDITIONS[0] is severity 1 with every component
+            row["choices"] = {f"{c[0]:g}/{c[1]}": picked[i][0] for i, c in enumerate(CONDITIONS)}
+            sim, (_, pred, spread) = sims[CONDITIONS[0]], picked[0]
             err = np.linalg.norm(pred[:, :n] - val.gt, axis=-1)
             valid = np.broadcast_to(sim.joint[..., None], err.shape)
             row["spearman"] = spearman(spread[:, :n][valid], err[valid])
