@@ -25,6 +25,29 @@ from mapdiffusion.smoothing import whittaker_smooth
 
 
 @dataclass(frozen=True)
+class LossDraws:
+    """The random draws of one :meth:`MapDiffusion.loss` call, one row per scene.
+
+    Drawn by :meth:`MapDiffusion.draw_loss` and handed back through ``loss(draws=...)``, they let a
+    caller fix the randomness of a batch, for instance to draw it once for a global batch and give
+    each data-parallel rank its rows (:meth:`rows`), so that the ranks' averaged update equals one
+    process on the whole batch.
+
+    Shapes:
+        t ``(B,)`` int64 steps in ``[1, t_trunc]``; eps ``(B, N, P, latent_dim)``; start ``(B,)``
+        bool (the scenes given the deterministic start) or None when no fraction was asked for.
+    """
+
+    t: torch.Tensor
+    eps: torch.Tensor
+    start: torch.Tensor | None = None
+
+    def rows(self, index) -> LossDraws:
+        """The draws of the scenes ``index`` selects (an index tensor, slice or bool mask)."""
+        return LossDraws(self.t[index], self.eps[index], None if self.start is None else self.start[index])
+
+
+@dataclass(frozen=True)
 class RefineOutput:
     """Attributes:
     refined: ``(B, N, P, D_in)`` the refined map in physical units; invalid points are returned
@@ -187,6 +210,7 @@ class MapDiffusion(nn.Module):
         context_mask: torch.Tensor | None = None,
         tangent_weight: float = 0.0,
         trust_weight: float = 1.0,
+        draws: LossDraws | None = None,
     ) -> torch.Tensor:
         """Diffusion loss of eq. 7: noise the *online* map at ``t ~ U[1, t_trunc]``, regress ``target``.
 
@@ -218,12 +242,15 @@ class MapDiffusion(nn.Module):
         scenes given the deterministic start in this pass; with none (``deterministic_fraction=0``
         or none drawn) it runs one more no-grad pass at that start for all of them.
 
+        ``draws`` (from :meth:`draw_loss`) fixes the steps, the noise and the deterministic-start
+        rows instead of drawing them from ``generator`` (``deterministic_fraction`` is then unused).
+
         Returns:
             A scalar tensor (0 with a gradient path when no point is valid).
 
         Raises:
             ValueError: ``deterministic_fraction`` outside ``[0, 1]``, a negative ``tangent_weight``
-                or ``trust_weight`` (and the input checks).
+                or ``trust_weight``, ``draws`` that do not fit the batch (and the input checks).
         """
         if not 0.0 <= float(deterministic_fraction) <= 1.0:
             raise ValueError(f"deterministic_fraction must lie in [0, 1], got {deterministic_fraction!r}")
@@ -246,11 +273,12 @@ class MapDiffusion(nn.Module):
         b = x.shape[0]
         start = None  # the scenes given the deterministic start, whose x̂_0 the trust head can judge
         if noise:
-            t = self.truncation.training_timesteps(b, generator=generator, device=x.device)
-            eps = torch.randn(z_online.shape, generator=generator, dtype=x.dtype).to(x.device)
-            if deterministic_fraction > 0:
-                u = torch.rand(b, generator=generator, dtype=torch.float64).to(x.device)
-                start = u < deterministic_fraction
+            if draws is None:
+                draws = self.draw_loss(z_online.shape, generator, deterministic_fraction, x.dtype)
+            self._check_draws(draws, z_online)
+            t, eps, start = draws.t.to(x.device), draws.eps.to(device=x.device, dtype=x.dtype), draws.start
+            if start is not None:
+                start = start.to(x.device)
                 t = torch.where(start, torch.full_like(t, self.truncation.t_trunc), t)
                 eps = eps * (~start).to(eps.dtype).view(b, *([1] * (eps.dim() - 1)))
             x_scaled = z_online + self.schedule.sigma(t, like=z_online) * eps
@@ -282,6 +310,33 @@ class MapDiffusion(nn.Module):
                 trust = self._trust_loss(x, z_online, z_target, target_x, masks)
             total = total + trust_weight * trust
         return total
+
+    def draw_loss(
+        self,
+        shape: tuple[int, ...] | torch.Size,
+        generator: torch.Generator | None = None,
+        deterministic_fraction: float = 0.0,
+        dtype: torch.dtype = torch.float32,
+    ) -> LossDraws:
+        """The draws :meth:`loss` makes for a batch of latent ``shape`` ``(B, N, P, latent_dim)``,
+        in the order it makes them (so the same generator state gives the same loss either way)."""
+        b = shape[0]
+        t = self.truncation.training_timesteps(b, generator=generator)
+        eps = torch.randn(tuple(shape), generator=generator, dtype=dtype)
+        start = None
+        if deterministic_fraction > 0:
+            start = torch.rand(b, generator=generator, dtype=torch.float64) < deterministic_fraction
+        return LossDraws(t, eps, start)
+
+    @staticmethod
+    def _check_draws(draws: LossDraws, z: torch.Tensor) -> None:
+        if tuple(draws.eps.shape) != tuple(z.shape) or tuple(draws.t.shape) != (z.shape[0],):
+            raise ValueError(
+                f"draws must hold t {(z.shape[0],)} and eps {tuple(z.shape)} (the latent batch), "
+                f"got t {tuple(draws.t.shape)} and eps {tuple(draws.eps.shape)}"
+            )
+        if draws.start is not None and tuple(draws.start.shape) != (z.shape[0],):
+            raise ValueError(f"draws.start must have shape {(z.shape[0],)}, got {tuple(draws.start.shape)}")
 
     def _reduce(self, err: torch.Tensor, mask: torch.Tensor, batch: int) -> torch.Tensor:
         err = err * mask.to(err.dtype)

@@ -229,3 +229,31 @@ def test_context_polylines_reach_the_denoiser_in_loss_refine_and_sample():
     assert s.samples.shape == (2, *online.shape)
     with pytest.raises(ValueError, match=r"context_polylines must have shape \(B=2, M, S, D=2\)"):
         model.refine(online, context_polylines=tracks[:1])
+
+
+def test_loss_draws_reproduce_the_generator_and_split_by_rows():
+    model = _model()
+    online = torch.randn(4, 5, 20, 2)
+    target = online + 0.1 * torch.randn_like(online)
+    for frac in (0.0, 0.5):
+        drawn = model.loss(
+            online, target, generator=torch.Generator().manual_seed(3), deterministic_fraction=frac
+        )
+        draws = model.draw_loss((4, 5, 20, model.codec.latent_dim), torch.Generator().manual_seed(3), frac)
+        assert torch.equal(model.loss(online, target, draws=draws), drawn)
+    # with a per-scene loss, the two halves' losses on their rows average to the whole batch's
+    torch.manual_seed(0)
+    summed = MapDiffusion(
+        MapDiffusionConfig(
+            codec=cartesian(),
+            denoiser=DenoiserConfig(hidden_dim=32, depth=1),
+            t_trunc=20,
+            loss_reduction="sum",
+        )
+    )
+    whole = summed.loss(online, target, draws=draws)
+    halves = [summed.loss(online[r::2], target[r::2], draws=draws.rows(slice(r, None, 2))) for r in (0, 1)]
+    torch.testing.assert_close((halves[0] + halves[1]) / 2, whole)
+    assert not torch.equal(halves[0], halves[1])
+    with pytest.raises(ValueError, match="draws must hold"):
+        model.loss(online[:3], target[:3], draws=draws)
