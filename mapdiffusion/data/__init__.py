@@ -15,6 +15,7 @@ from mapdiffusion.data.discover import (
     find_scene,
     load_scenes,
 )
+from mapdiffusion.data.errors import DataFormatError, MissingFieldError
 from mapdiffusion.data.layouts import (
     CenterlinePolicy,
     ElementArrays,
@@ -50,12 +51,14 @@ __all__ = [
     "AgentType",
     "BENCHMARK_SPLIT",
     "CenterlinePolicy",
+    "DataFormatError",
     "ElementArrays",
     "ElementClass",
     "Layout",
     "LayoutPrediction",
     "MapData",
     "MapPatch",
+    "MissingFieldError",
     "PatchBatch",
     "PatchConfig",
     "Pose",

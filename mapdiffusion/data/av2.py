@@ -18,6 +18,9 @@ Map elements follow the online-mapping convention of MapTR/StreamMapNet on Argov
 
 The scene readers combine a map with the tracks of :mod:`mapdiffusion.data.av2_tracks` (which
 need pyarrow, ``pip install 'mapdiffusion[data]'``, imported on first use).
+
+Bad input raises :class:`~mapdiffusion.data.errors.DataFormatError` naming the file and the field
+(``lane_segments[<id>].left_lane_boundary[3].x``); coordinates must be finite.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from mapdiffusion.data.av2_tracks import (
     read_av2_forecasting_tracks,
     read_av2_sensor_tracks,
 )
+from mapdiffusion.data.errors import FILE_FIELD, DataFormatError, MissingFieldError, check_finite
 from mapdiffusion.data.schema import ElementClass, MapData, Scene
 from mapdiffusion.geometry import (
     concatenate_chain,
@@ -48,8 +52,63 @@ NO_MARK_TYPES = frozenset({"NONE", "UNKNOWN"})
 """Lane mark types that are not painted dividers."""
 
 
-def _xyz(points: list[dict]) -> np.ndarray:
-    return np.array([[p["x"], p["y"], p.get("z", 0.0)] for p in points], dtype=np.float64)
+_NUMBER = frozenset({int, float})
+
+
+def _xyz(points: object, field: str, path: Path, min_points: int) -> np.ndarray:
+    """``(K, 3)`` from a list of ``{x, y[, z]}`` objects with finite coordinates."""
+    if not isinstance(points, list):
+        raise DataFormatError(path, field, f"expected a list of points, got {type(points).__name__}")
+    if len(points) < min_points:
+        raise DataFormatError(path, field, f"has {len(points)} points, needs at least {min_points}")
+    rows = []
+    for k, p in enumerate(points):
+        if not isinstance(p, dict):
+            raise DataFormatError(
+                path, f"{field}[{k}]", f"expected a point {{x, y[, z]}}, got {type(p).__name__}"
+            )
+        row = [p.get("x"), p.get("y"), p.get("z", 0.0)]
+        for key, value in zip("xyz", row, strict=True):
+            if type(value) not in _NUMBER:
+                problem = "missing" if value is None and key not in p else f"expected a number, got {value!r}"
+                raise DataFormatError(path, f"{field}[{k}].{key}", problem)
+        rows.append(row)
+    try:
+        out = np.array(rows, dtype=np.float64)
+    except OverflowError:  # an integer beyond float64
+        raise DataFormatError(path, field, "has a coordinate too large for a float") from None
+    check_finite(out, path, field)
+    return out
+
+
+def _load_json(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_bytes())
+    except ValueError as e:  # json.JSONDecodeError, UnicodeDecodeError
+        raise DataFormatError(path, FILE_FIELD, f"not valid JSON ({e})") from e
+    if not isinstance(data, dict):
+        raise DataFormatError(path, FILE_FIELD, f"expected a JSON object, got {type(data).__name__}")
+    return data
+
+
+def _entries(data: dict, key: str, path: Path) -> dict[str, dict]:
+    """``data[key]``, an object of id -> entry objects ({} when absent)."""
+    table = data.get(key, {})
+    if not isinstance(table, dict):
+        raise DataFormatError(path, key, f"expected a JSON object of id -> entry, got {type(table).__name__}")
+    for entry_id, entry in table.items():
+        if not isinstance(entry, dict):
+            raise DataFormatError(
+                path, f"{key}[{entry_id}]", f"expected a JSON object, got {type(entry).__name__}"
+            )
+    return table
+
+
+def _member(entry: dict, key: str, field: str, path: Path) -> object:
+    try:
+        return entry[key]
+    except KeyError:
+        raise MissingFieldError(path, f"{field}.{key}", "missing") from None
 
 
 def av2_centerline(
@@ -157,23 +216,34 @@ def read_av2_map(
         The map in the city frame ``"av2:city:<CITY>"`` (``"av2:city:unknown"`` if not known).
 
     Raises:
-        ValueError: the file lacks ``lane_segments``.
+        FileNotFoundError: the file does not exist.
+        DataFormatError: (a ``ValueError``) the file is not JSON, lacks ``lane_segments``, or an
+            entry has a missing key, a value of the wrong type, too few points or non-finite
+            coordinates.
     """
     path = Path(path)
-    with open(path) as f:
-        data = json.load(f)
+    data = _load_json(path)
     if "lane_segments" not in data:
-        raise ValueError(f"{path} is not an Argoverse 2 map: no 'lane_segments' key")
+        raise MissingFieldError(path, "lane_segments", "missing: this is not an Argoverse 2 map")
     city = city or city_from_map_path(path) or "unknown"
 
     dividers: list[tuple[str, np.ndarray]] = []
     seen: set[bytes] = set()
     centerlines: list[tuple[str, np.ndarray]] = []
-    for seg_id, seg in data["lane_segments"].items():
-        left, right = _xyz(seg["left_lane_boundary"]), _xyz(seg["right_lane_boundary"])
+    for seg_id, seg in _entries(data, "lane_segments", path).items():
+        field = f"lane_segments[{seg_id}]"
+        left, right = (
+            _xyz(_member(seg, f"{side}_lane_boundary", field, path), f"{field}.{side}_lane_boundary", path, 2)
+            for side in ("left", "right")
+        )
         centerlines.append((f"lane:{seg_id}:centerline", av2_centerline(left, right)[:, :2]))
         for side, bound in (("left", left), ("right", right)):
-            if seg.get(f"{side}_lane_mark_type", "NONE") in NO_MARK_TYPES:
+            mark = seg.get(f"{side}_lane_mark_type", "NONE")
+            if not isinstance(mark, str):
+                raise DataFormatError(
+                    path, f"{field}.{side}_lane_mark_type", f"expected a string, got {mark!r}"
+                )
+            if mark in NO_MARK_TYPES:
                 continue
             line = bound[:, :2]
             key, key_rev = (np.round(x * 100).astype(np.int64).tobytes() for x in (line, line[::-1]))
@@ -182,7 +252,18 @@ def read_av2_map(
             seen.add(key)
             dividers.append((f"lane:{seg_id}:{side}", line))
 
-    areas = [(str(k), _xyz(a["area_boundary"])[:, :2]) for k, a in data.get("drivable_areas", {}).items()]
+    areas = [
+        (
+            str(k),
+            _xyz(
+                _member(a, "area_boundary", f"drivable_areas[{k}]", path),
+                f"drivable_areas[{k}].area_boundary",
+                path,
+                3,
+            )[:, :2],
+        )
+        for k, a in _entries(data, "drivable_areas", path).items()
+    ]
     boundaries = drivable_area_boundaries([a for _, a in areas])
     if remove_boundary_dividers and boundaries:
         dividers = [(i, d) for i, d in dividers if _near_fraction(d, boundaries, 0.3, 0.5) < 0.5]
@@ -193,8 +274,12 @@ def read_av2_map(
     ]
 
     crossings = []
-    for pc_id, pc in data.get("pedestrian_crossings", {}).items():
-        edge1, edge2 = _xyz(pc["edge1"])[:, :2], _xyz(pc["edge2"])[:, :2]
+    for pc_id, pc in _entries(data, "pedestrian_crossings", path).items():
+        field = f"pedestrian_crossings[{pc_id}]"
+        edge1, edge2 = (
+            _xyz(_member(pc, edge, field, path), f"{field}.{edge}", path, 1)[:, :2]
+            for edge in ("edge1", "edge2")
+        )
         ring = np.concatenate([edge1, edge2[::-1], edge1[:1]])
         crossings.append((f"crossing:{pc_id}", ring))
 
@@ -204,14 +289,17 @@ def read_av2_map(
         + [(i, e, ElementClass.PED_CROSSING) for i, e in crossings]
         + [(i, e, ElementClass.CENTERLINE) for i, e in centerlines]
     )
-    return MapData(
-        elements=[e for _, e, _ in named],
-        classes=[c for _, _, c in named],
-        frame=f"av2:city:{city}",
-        source=path.name,
-        drivable_areas=[a for _, a in areas],
-        element_ids=[i for i, _, _ in named],
-    )
+    try:  # finite inputs can still overflow to inf (coordinates near 1e308)
+        return MapData(
+            elements=[e for _, e, _ in named],
+            classes=[c for _, _, c in named],
+            frame=f"av2:city:{city}",
+            source=path.name,
+            drivable_areas=[a for _, a in areas],
+            element_ids=[i for i, _, _ in named],
+        )
+    except ValueError as e:
+        raise DataFormatError(path, "lane_segments", str(e)) from e
 
 
 def _one(folder: Path, pattern: str) -> Path:

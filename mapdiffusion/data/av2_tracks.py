@@ -4,6 +4,10 @@ Sensor logs store cuboids in the ego frame (``annotations.feather``) and the ego
 frame (``city_SE3_egovehicle.feather``); rows are joined on ``timestamp_ns`` and composed into
 city-frame positions and yaws, and velocities come from finite differences. Both readers need
 pyarrow (``pip install 'mapdiffusion[data]'``), imported on first use.
+
+Every row is an observation, so every number the readers use must be finite and no cell may be
+null; bad input raises :class:`~mapdiffusion.data.errors.DataFormatError` naming the file and the
+column.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from mapdiffusion._optional import require
+from mapdiffusion.data.errors import FILE_FIELD, DataFormatError, MissingFieldError, check_finite
 from mapdiffusion.data.schema import AgentType, Tracks
 
 logger = logging.getLogger(__name__)
@@ -118,15 +123,62 @@ def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
     )
 
 
-def _read_table(path: Path, columns: list[str]) -> dict[str, np.ndarray]:
-    if path.suffix == ".parquet":
-        table = require("pyarrow.parquet", "data").read_table(path)
-    else:
-        table = require("pyarrow.feather", "data").read_table(path)
-    missing = [c for c in columns if c not in table.column_names]
+def _read_table(path: Path, columns: dict[str, str]) -> dict[str, np.ndarray]:
+    """The columns of a parquet or feather table as numpy arrays.
+
+    Args:
+        path: the file.
+        columns: name -> ``"number"`` (an integer or float column, read as finite float64),
+            ``"integer"`` (int64) or ``"any"`` (read as str).
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        DataFormatError: the file is not a readable table, has no rows, lacks a column, or a
+            column has nulls, the wrong type or non-finite numbers.
+    """
+    pa = require("pyarrow", "data")
+    reader = require("pyarrow.parquet" if path.suffix == ".parquet" else "pyarrow.feather", "data")
+    try:
+        table = reader.read_table(path)
+        names = table.column_names  # decoded here: a corrupt name fails here
+    except FileNotFoundError:
+        raise
+    except (pa.ArrowException, OSError, ValueError) as e:  # ArrowInvalid, ArrowIOError, UnicodeDecodeError
+        raise DataFormatError(path, FILE_FIELD, f"not a readable {path.suffix[1:]} table ({e})") from e
+    missing = [c for c in columns if c not in names]
     if missing:
-        raise ValueError(f"{path.name} lacks columns {missing}; it has {table.column_names}")
-    return {c: table.column(c).to_numpy(zero_copy_only=False) for c in columns}
+        raise MissingFieldError(
+            path, missing[0], f"missing: {path.name} lacks columns {missing}; it has {names}"
+        )
+    if table.num_rows == 0:
+        raise DataFormatError(path, FILE_FIELD, "has no rows")
+    out = {}
+    for name, kind in columns.items():
+        column = table.column(name)
+        if kind == "any":
+            if pa.types.is_nested(column.type):
+                raise DataFormatError(path, name, f"expected a column of scalars, got {column.type}")
+        elif not (pa.types.is_integer(column.type) or kind == "number" and pa.types.is_floating(column.type)):
+            expected = "an integer" if kind == "integer" else "a numeric"
+            raise DataFormatError(path, name, f"expected {expected} column, got {column.type}")
+        if column.null_count:
+            raise DataFormatError(path, name, f"has {column.null_count} null cells")
+        try:
+            values = column.to_numpy(zero_copy_only=False)
+        except (pa.ArrowException, UnicodeDecodeError) as e:  # e.g. strings that are not UTF-8
+            raise DataFormatError(path, name, f"cannot be read ({e})") from e
+        if kind == "number":
+            values = values.astype(np.float64)
+            check_finite(values, path, name)
+        out[name] = values.astype(np.int64 if kind == "integer" else np.float64 if kind == "number" else str)
+    return out
+
+
+def _tracks(path: Path, **fields) -> Tracks:
+    try:
+        return Tracks(**fields)
+    except ValueError as e:  # left over after the column checks, e.g. a position overflowing to inf
+        raise DataFormatError(path, "<tracks>", str(e)) from e
 
 
 def read_av2_sensor_tracks(log_dir: str | Path, frame: str) -> Tracks:
@@ -143,7 +195,8 @@ def read_av2_sensor_tracks(log_dir: str | Path, frame: str) -> Tracks:
 
     Raises:
         FileNotFoundError: the annotation or pose file is missing.
-        ValueError: an annotation timestamp has no ego pose.
+        DataFormatError: (a ``ValueError``) an annotation timestamp has no ego pose, a quaternion
+            is zero, or a table is unreadable or lacks, nulls or mistypes a column.
     """
     log_dir = Path(log_dir)
     ann_path = next(
@@ -156,9 +209,24 @@ def read_av2_sensor_tracks(log_dir: str | Path, frame: str) -> Tracks:
     )
     if ann_path is None:
         raise FileNotFoundError(f"no annotations.feather or annotations_with_ego.feather in {log_dir}")
-    pose_cols = ["timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m"]
-    ann = _read_table(ann_path, [*pose_cols, "track_uuid", "category", "length_m", "width_m", "height_m"])
-    ego = _read_table(log_dir / "city_SE3_egovehicle.feather", pose_cols)
+    pose_cols = {
+        "timestamp_ns": "integer",
+        **dict.fromkeys(["qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m"], "number"),
+    }
+    ann_cols = {
+        **pose_cols,
+        "track_uuid": "any",
+        "category": "any",
+        **dict.fromkeys(["length_m", "width_m", "height_m"], "number"),
+    }
+    ann = _read_table(ann_path, ann_cols)
+    ego_path = log_dir / "city_SE3_egovehicle.feather"
+    ego = _read_table(ego_path, pose_cols)
+    for table, table_path in ((ann, ann_path), (ego, ego_path)):
+        norm = np.linalg.norm(np.stack([table[k] for k in ("qw", "qx", "qy", "qz")], -1), axis=-1)
+        if not (norm > 0).all():
+            row = int(np.argmin(norm > 0))
+            raise DataFormatError(table_path, "qw", f"the quaternion (qw, qx, qy, qz) of row {row} is zero")
 
     times = np.unique(ann["timestamp_ns"])
     order = np.argsort(ego["timestamp_ns"])
@@ -166,7 +234,9 @@ def read_av2_sensor_tracks(log_dir: str | Path, frame: str) -> Tracks:
     pose_idx = np.clip(np.searchsorted(ego_ts, times), 0, len(ego_ts) - 1)
     if not np.array_equal(ego_ts[pose_idx], times):
         missing = int((ego_ts[pose_idx] != times).sum())
-        raise ValueError(f"{missing} annotation timestamps of {log_dir.name} have no ego pose")
+        raise DataFormatError(
+            ann_path, "timestamp_ns", f"{missing} annotation timestamps of {log_dir.name} have no ego pose"
+        )
     pose_idx = order[pose_idx]
     ego_rot = _quat_to_matrix(np.stack([ego[k][pose_idx] for k in ("qw", "qx", "qy", "qz")], -1))
     ego_t = np.stack([ego[k][pose_idx] for k in ("tx_m", "ty_m", "tz_m")], -1)
@@ -212,7 +282,8 @@ def read_av2_sensor_tracks(log_dir: str | Path, frame: str) -> Tracks:
         types = np.concatenate([types, [AgentType.VEHICLE]])
         track_ids.append("ego")
     seconds = (times - times[0]) * 1e-9
-    return Tracks(
+    return _tracks(
+        ann_path,
         timestamps=seconds,
         position=position,
         heading=heading,
@@ -235,25 +306,45 @@ def read_av2_forecasting_tracks(path: str | Path, frame: str | None = None) -> T
 
     Returns:
         Tracks on ``num_timestamps`` steps; sizes are NaN (the format stores none).
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        DataFormatError: (a ``ValueError``) the table is unreadable or lacks, nulls or mistypes a
+            column, ``num_timestamps`` differs between rows or exceeds the number of rows, a
+            ``timestep`` is outside ``[0, num_timestamps)`` or the time span is not positive.
     """
     path = Path(path)
-    cols = [
-        "track_id",
-        "object_type",
-        "timestep",
-        "position_x",
-        "position_y",
-        "heading",
-        "velocity_x",
-        "velocity_y",
-        "num_timestamps",
-        "start_timestamp",
-        "end_timestamp",
-        "city",
-    ]
+    cols = {
+        "track_id": "any",
+        "object_type": "any",
+        "timestep": "integer",
+        **dict.fromkeys(["position_x", "position_y", "heading", "velocity_x", "velocity_y"], "number"),
+        "num_timestamps": "integer",
+        "start_timestamp": "number",
+        "end_timestamp": "number",
+        "city": "any",
+    }
     t = _read_table(path, cols)
     num_steps = int(t["num_timestamps"][0])
+    if num_steps < 1 or (t["num_timestamps"] != num_steps).any():
+        counts = sorted(set(t["num_timestamps"].tolist()))
+        raise DataFormatError(
+            path, "num_timestamps", f"must be one positive count in every row, got {counts}"
+        )
+    if num_steps > len(t["timestep"]):  # the AV is observed at every step: a row per step at least
+        raise DataFormatError(
+            path, "num_timestamps", f"is {num_steps}, more than the table's {len(t['timestep'])} rows"
+        )
+    outside = t["timestep"][(t["timestep"] < 0) | (t["timestep"] >= num_steps)]
+    if len(outside):
+        raise DataFormatError(
+            path,
+            "timestep",
+            f"must lie in [0, {num_steps}), got {len(outside)} outside, such as {outside[0]}",
+        )
     dt = (float(t["end_timestamp"][0]) - float(t["start_timestamp"][0])) * 1e-9 / max(num_steps - 1, 1)
+    if num_steps > 1 and not dt > 0:
+        raise DataFormatError(path, "end_timestamp", f"must come after start_timestamp, got a step of {dt} s")
     track_col = t["track_id"].astype(str)
     ids, first = np.unique(track_col, return_index=True)
     ids = ids[np.argsort(first)]
@@ -271,7 +362,8 @@ def read_av2_forecasting_tracks(path: str | Path, frame: str | None = None) -> T
     for k, kind in zip(a_idx, t["object_type"].astype(str), strict=True):
         types[k] = FORECASTING_TYPES.get(kind, AgentType.OTHER)
     city = CITY_CODES.get(str(t["city"][0]), str(t["city"][0]))
-    return Tracks(
+    return _tracks(
+        path,
         timestamps=np.arange(num_steps) * dt,
         position=position,
         heading=heading,

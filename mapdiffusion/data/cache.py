@@ -5,6 +5,8 @@ name, every source file's resolved path, modification time and size, the
 :class:`~mapdiffusion.data.patches.PatchConfig`, the
 :class:`~mapdiffusion.data.sampling.PoseSampler` and :data:`CACHE_VERSION`. Touching or replacing
 a source file, or changing a setting, gives a new key; stale entries are simply never read.
+An entry that is not what :func:`save_patches` writes raises
+:class:`~mapdiffusion.data.errors.DataFormatError` naming the file and the array.
 """
 
 from __future__ import annotations
@@ -13,19 +15,49 @@ import hashlib
 import json
 import logging
 import os
+import struct
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from mapdiffusion.data.discover import SceneRef
+from mapdiffusion.data.errors import FILE_FIELD, DataFormatError, MissingFieldError, check_finite, describe
 from mapdiffusion.data.patches import MapPatch, PatchConfig
 from mapdiffusion.data.sampling import PoseSampler, sample_patches
+from mapdiffusion.data.schema import ElementClass
 
 logger = logging.getLogger(__name__)
 
 CACHE_VERSION = 1
 """Bumped whenever readers or patch extraction change what they produce."""
+
+_ARRAYS = {
+    # name: (dtype kinds, shape; B = patches, M = elements of all patches)
+    "points": ("fiu", None),  # (M, P, 2), checked against counts and num_points
+    "classes": ("iu", ("M",)),
+    "mask": ("b", ("M",)),
+    "counts": ("iu", ("B",)),
+    "origins": ("fiu", ("B", 2)),
+    "headings": ("fiu", ("B",)),
+    "scenes": ("U", ("B",)),
+    "time_indices": ("iu", ("B",)),
+    "track_indices": ("iu", ("B",)),
+    "num_points": ("iu", ()),
+}
+"""The arrays of an entry, as :func:`save_patches` writes them."""
+_UNREADABLE = (
+    ValueError,
+    EOFError,
+    OSError,
+    zipfile.BadZipFile,
+    NotImplementedError,
+    struct.error,
+    OverflowError,
+)
+"""What ``np.load`` raises on bytes that are not an npz of plain arrays (a truncated or corrupt zip,
+a bad ``.npy`` header, pickled objects)."""
 
 
 def cache_key(ref: SceneRef, config: PatchConfig, sampler: PoseSampler) -> str:
@@ -75,26 +107,74 @@ def save_patches(path: str | Path, patches: list[MapPatch]) -> None:
         raise
 
 
-def load_patches(path: str | Path) -> list[MapPatch]:
-    """Read patches written by :func:`save_patches`."""
-    with np.load(path, allow_pickle=False) as data:
-        counts = data["counts"]
-        bounds = np.concatenate([[0], np.cumsum(counts)])
-        num_points = int(data["num_points"])
-        points = data["points"].reshape(-1, num_points, 2) if len(counts) else data["points"]
-        return [
-            MapPatch(
-                points=points[bounds[b] : bounds[b + 1]],
-                classes=data["classes"][bounds[b] : bounds[b + 1]],
-                mask=data["mask"][bounds[b] : bounds[b + 1]],
-                origin=data["origins"][b],
-                heading=float(data["headings"][b]),
-                scene=str(data["scenes"][b]),
-                time_index=int(data["time_indices"][b]),
-                track_index=int(data["track_indices"][b]),
+def _read_arrays(path: Path) -> dict[str, np.ndarray]:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if not isinstance(data, np.lib.npyio.NpzFile):
+                raise DataFormatError(path, FILE_FIELD, "not an npz archive but a single array")
+            missing = [name for name in _ARRAYS if name not in data.files]
+            if missing:
+                raise MissingFieldError(path, missing[0], f"missing: the entry lacks arrays {missing}")
+            arrays = {name: data[name] for name in _ARRAYS}
+    except (FileNotFoundError, DataFormatError):
+        raise
+    except _UNREADABLE as e:
+        raise DataFormatError(path, FILE_FIELD, f"not a readable npz archive ({describe(e)})") from e
+    counts = arrays["counts"]
+    if counts.dtype.kind in "iu" and counts.ndim == 1 and (counts >= 0).all():
+        sizes = {"B": len(counts), "M": int(counts.sum())}
+    else:
+        raise DataFormatError(
+            path, "counts", f"expected (B,) non-negative integers, got {counts.dtype} {counts.shape}"
+        )
+    for name, (kinds, dims) in _ARRAYS.items():
+        value = arrays[name]
+        if value.dtype.kind not in kinds:
+            raise DataFormatError(path, name, f"expected dtype kind {kinds!r}, got {value.dtype}")
+        shape = None if dims is None else tuple(sizes.get(d, d) for d in dims)
+        if shape is not None and value.shape != shape:
+            raise DataFormatError(path, name, f"expected shape {shape}, got {value.shape}")
+    num_points = int(arrays["num_points"])
+    if sizes["B"]:
+        if num_points < 0 or arrays["points"].size != sizes["M"] * num_points * 2:
+            raise DataFormatError(
+                path,
+                "points",
+                f"expected ({sizes['M']}, {num_points}, 2) points, got shape {arrays['points'].shape}",
             )
-            for b in range(len(counts))
-        ]
+        arrays["points"] = arrays["points"].reshape(sizes["M"], num_points, 2)
+    for name in ("points", "origins", "headings"):
+        check_finite(arrays[name], path, name)
+    unknown = sorted(set(arrays["classes"].tolist()) - {int(c) for c in ElementClass})
+    if unknown:
+        raise DataFormatError(path, "classes", f"holds {unknown}, which are not ElementClass values")
+    return arrays
+
+
+def load_patches(path: str | Path) -> list[MapPatch]:
+    """Read patches written by :func:`save_patches`.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        DataFormatError: (a ``ValueError``) the file is not an npz archive of plain arrays, or an
+            array is missing, of the wrong dtype or shape, or holds NaN/inf or unknown classes.
+    """
+    path = Path(path)
+    data = _read_arrays(path)
+    bounds = np.concatenate([[0], np.cumsum(data["counts"])])
+    return [
+        MapPatch(
+            points=data["points"][bounds[b] : bounds[b + 1]],
+            classes=data["classes"][bounds[b] : bounds[b + 1]],
+            mask=data["mask"][bounds[b] : bounds[b + 1]],
+            origin=data["origins"][b],
+            heading=float(data["headings"][b]),
+            scene=str(data["scenes"][b]),
+            time_index=int(data["time_indices"][b]),
+            track_index=int(data["track_indices"][b]),
+        )
+        for b in range(len(data["counts"]))
+    ]
 
 
 def cached_patches(

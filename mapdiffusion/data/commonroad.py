@@ -14,16 +14,21 @@ Dynamic obstacles (``<dynamicObstacle>`` in 2020a, ``<obstacle>`` with role ``dy
 become tracks on the scenario's time grid (``timeStepSize`` s). Their ``velocity`` is a speed
 along the orientation, so the velocity vector is ``v (cos θ, sin θ)``. The planning problem's
 initial state is not a recorded track, so the tracks have no ego.
+
+Bad input raises :class:`~mapdiffusion.data.errors.DataFormatError` naming the file and the
+element, as a path such as ``lanelet[id=3]/leftBound/point[2]/x``; numbers must be finite.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 
+from mapdiffusion.data.errors import FILE_FIELD, DataFormatError
 from mapdiffusion.data.schema import AgentType, ElementClass, MapData, Scene, Tracks
 from mapdiffusion.geometry import concatenate_chain, join_polylines, resample_polyline
 
@@ -48,19 +53,38 @@ OBSTACLE_TYPES: dict[str, AgentType] = {
 """CommonRoad obstacle types; anything else is OTHER."""
 
 
-def _points(bound: ET.Element) -> np.ndarray:
+def _number(text: str | None, field: str, path: Path) -> float:
+    """A finite number from an element's or attribute's text."""
+    if text is None:
+        raise DataFormatError(path, field, "missing")
+    try:
+        value = float(text)
+    except ValueError:
+        raise DataFormatError(path, field, f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise DataFormatError(path, field, f"expected a finite number, got {text!r}")
+    return value
+
+
+def _points(bound: ET.Element, field: str, path: Path) -> np.ndarray:
+    points = bound.findall("point")
+    if len(points) < 2:
+        raise DataFormatError(path, field, f"has {len(points)} points, needs at least 2")
     return np.array(
-        [[float(p.findtext("x")), float(p.findtext("y"))] for p in bound.findall("point")],
+        [
+            [_number(p.findtext(a), f"{field}/point[{k}]/{a}", path) for a in "xy"]
+            for k, p in enumerate(points)
+        ],
         dtype=np.float64,
     )
 
 
-def _exact(state: ET.Element, tag: str) -> float | None:
+def _exact(state: ET.Element, tag: str, field: str, path: Path) -> float | None:
     node = state.find(tag)
     if node is None:
         return None
     text = node.findtext("exact")
-    return None if text is None else float(text)
+    return None if text is None else _number(text, f"{field}/{tag}/exact", path)
 
 
 def _bound_key(line: np.ndarray) -> frozenset[bytes]:
@@ -68,13 +92,17 @@ def _bound_key(line: np.ndarray) -> frozenset[bytes]:
     return frozenset({rounded.tobytes(), rounded[::-1].tobytes()})
 
 
-def _read_map(root: ET.Element, frame: str, source: str) -> MapData:
+def _read_map(root: ET.Element, frame: str, path: Path) -> MapData:
     lanelets = {}
     for ll in root.findall("lanelet"):
         left, right = ll.find("leftBound"), ll.find("rightBound")
+        field = f"lanelet[id={ll.get('id')}]"
         if left is None or right is None:
-            raise ValueError(f"{source}: lanelet {ll.get('id')} lacks a leftBound or rightBound")
-        entry = {"left": _points(left), "right": _points(right)}
+            raise DataFormatError(path, field, f"lanelet {ll.get('id')} lacks a leftBound or rightBound")
+        entry = {
+            "left": _points(left, f"{field}/leftBound", path),
+            "right": _points(right, f"{field}/rightBound", path),
+        }
         for side in ("left", "right"):
             adj = ll.find(f"adjacent{side.capitalize()}")
             # the neighbour's bound that coincides with ours: its other side if it drives the
@@ -120,7 +148,7 @@ def _read_map(root: ET.Element, frame: str, source: str) -> MapData:
         elements=elements,
         classes=classes,
         frame=frame,
-        source=source,
+        source=path.name,
         drivable_areas=areas,
         element_ids=ids,
     )
@@ -132,37 +160,41 @@ def _dynamic_obstacles(root: ET.Element) -> list[ET.Element]:
     return obstacles
 
 
-def _read_tracks(root: ET.Element, frame: str, source: str) -> Tracks:
-    dt = float(root.get("timeStepSize", "0.1"))
+def _read_tracks(root: ET.Element, frame: str, path: Path) -> Tracks:
+    dt = _number(root.get("timeStepSize", "0.1"), "commonRoad@timeStepSize", path)
+    if dt <= 0:
+        raise DataFormatError(path, "commonRoad@timeStepSize", f"must be positive (s), got {dt}")
     rows = []  # (agent, step, x, y, heading, speed)
     types, sizes, ids = [], [], []
     for obstacle in _dynamic_obstacles(root):
         k = len(ids)
         ids.append(obstacle.get("id"))
+        field = f"{obstacle.tag}[id={ids[-1]}]"
         types.append(OBSTACLE_TYPES.get((obstacle.findtext("type") or "").strip(), AgentType.OTHER))
         rect = obstacle.find("shape/rectangle")
         sizes.append(
-            [float(rect.findtext("length")), float(rect.findtext("width"))]
+            [_number(rect.findtext(d), f"{field}/shape/rectangle/{d}", path) for d in ("length", "width")]
             if rect is not None
             else [np.nan, np.nan]
         )
-        states = [obstacle.find("initialState"), *obstacle.findall("trajectory/state")]
-        for state in states:
+        states = [("initialState", obstacle.find("initialState"))]
+        states += [(f"trajectory/state[{j}]", s) for j, s in enumerate(obstacle.findall("trajectory/state"))]
+        for name, state in states:
             if state is None:
                 continue
+            where = f"{field}/{name}"
             point = state.find("position/point")
-            step = _exact(state, "time")
+            step = _exact(state, "time", where, path)
             if point is None or step is None:
-                logger.debug("%s: obstacle %s has a state without exact position/time", source, ids[-1])
+                logger.debug("%s: obstacle %s has a state without exact position/time", path.name, ids[-1])
                 continue
             rows.append(
                 (
                     k,
                     int(round(step)),
-                    float(point.findtext("x")),
-                    float(point.findtext("y")),
-                    _exact(state, "orientation") or 0.0,
-                    _exact(state, "velocity") or 0.0,
+                    *(_number(point.findtext(a), f"{where}/position/point/{a}", path) for a in "xy"),
+                    _exact(state, "orientation", where, path) or 0.0,
+                    _exact(state, "velocity", where, path) or 0.0,
                 )
             )
     table = np.array(rows, dtype=np.float64).reshape(-1, 6)
@@ -178,7 +210,8 @@ def _read_tracks(root: ET.Element, frame: str, source: str) -> Tracks:
     heading[agents, steps] = table[:, 4]
     velocity[agents, steps] = table[:, 5:6] * np.stack([np.cos(table[:, 4]), np.sin(table[:, 4])], -1)
     valid[agents, steps] = True
-    return Tracks(
+    return _tracks(
+        path,
         timestamps=(np.arange(num_steps) + first) * dt,
         position=position,
         heading=heading,
@@ -189,6 +222,13 @@ def _read_tracks(root: ET.Element, frame: str, source: str) -> Tracks:
         track_ids=ids,
         frame=frame,
     )
+
+
+def _tracks(path: Path, **fields) -> Tracks:
+    try:
+        return Tracks(**fields)
+    except ValueError as e:  # what the element checks leave to the schema, e.g. repeated ids
+        raise DataFormatError(path, "dynamicObstacle", str(e)) from e
 
 
 def read_commonroad(path: str | Path, name: str | None = None) -> Scene:
@@ -202,15 +242,25 @@ def read_commonroad(path: str | Path, name: str | None = None) -> Scene:
         A scene in the frame ``"commonroad:<benchmark id>"``.
 
     Raises:
-        ValueError: the file is not a CommonRoad scenario or a lanelet lacks a bound.
+        FileNotFoundError: the file does not exist.
+        DataFormatError: (a ``ValueError``) the file is not well-formed XML or not a CommonRoad
+            scenario, a lanelet lacks a bound or has fewer than 2 points on one, or a number is
+            missing, malformed or not finite.
     """
     path = Path(path)
-    root = ET.parse(path).getroot()
+    try:
+        root = ET.parse(path).getroot()
+    except (ET.ParseError, LookupError) as e:  # LookupError: an unknown encoding in the declaration
+        raise DataFormatError(path, FILE_FIELD, f"not well-formed XML ({e})") from e
     if root.tag != "commonRoad":
-        raise ValueError(f"{path} is not a CommonRoad scenario: root element is <{root.tag}>")
+        raise DataFormatError(path, "<root>", f"not a CommonRoad scenario: root element is <{root.tag}>")
     frame = f"commonroad:{root.get('benchmarkID', path.stem)}"
+    try:
+        scene_map = _read_map(root, frame, path)
+    except DataFormatError:
+        raise
+    except ValueError as e:  # finite inputs can still overflow to inf (coordinates near 1e308)
+        raise DataFormatError(path, "lanelet", str(e)) from e
     return Scene(
-        map=_read_map(root, frame, path.name),
-        tracks=_read_tracks(root, frame, path.name),
-        name=name or f"commonroad:{path.stem}",
+        map=scene_map, tracks=_read_tracks(root, frame, path), name=name or f"commonroad:{path.stem}"
     )

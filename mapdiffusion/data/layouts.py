@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mapdiffusion.data.errors import DataFormatError, MissingFieldError, check_finite, describe
 from mapdiffusion.data.schema import ElementClass
 
 
@@ -104,6 +105,16 @@ def _numpy(value: object) -> np.ndarray:
     return np.asarray(value)
 
 
+def _numbers(value: object, dtype: type, key: str, source: str) -> np.ndarray:
+    """``value`` (array, list or tensor) as a finite array of ``dtype``."""
+    try:
+        array = np.asarray(_numpy(value), dtype=np.float64).astype(dtype)
+    except (TypeError, ValueError, OverflowError) as e:  # strings, ragged lists, dicts ...
+        raise DataFormatError(source, key, f"expected an array of numbers ({describe(e)})") from None
+    check_finite(array, source, key)  # after the cast: float32 overflows where float64 does not
+    return array
+
+
 def to_layout(
     points: np.ndarray,
     classes: np.ndarray,
@@ -162,7 +173,9 @@ def to_layout(
     )
 
 
-def from_layout(prediction: Mapping[str, object], layout: Layout | str) -> ElementArrays:
+def from_layout(
+    prediction: Mapping[str, object], layout: Layout | str, *, source: str = "prediction"
+) -> ElementArrays:
     """Read a host's prediction dict into this package's classes.
 
     Args:
@@ -170,33 +183,55 @@ def from_layout(prediction: Mapping[str, object], layout: Layout | str) -> Eleme
             and optionally ``scores``/``scores_3d`` ``(N,)`` (ones when absent); numpy arrays,
             lists or CPU/GPU torch tensors.
         layout: the host layout.
+        source: where the prediction came from (a file name, say), named in errors.
 
     Raises:
-        KeyError: vectors or labels are missing.
-        ValueError: shapes disagree or a label is not an id of ``layout``.
+        MissingFieldError: (a ``KeyError`` and a ``DataFormatError``) vectors or labels are missing.
+        DataFormatError: (a ``ValueError``) ``prediction`` is not a mapping, a value is not an
+            array of finite numbers, shapes disagree, or a label is not an integer id of ``layout``.
     """
     layout = Layout(layout)
-    found = {}
+    if not isinstance(prediction, Mapping):
+        raise DataFormatError(source, "<prediction>", f"expected a mapping, got {type(prediction).__name__}")
+    found: dict[str, str | None] = {}
     for field, names in _KEYS.items():
         key = next((k for k in names if k in prediction), None)
         if key is None and field != "scores":
-            raise KeyError(f"prediction needs one of the keys {names}; it has {sorted(prediction)}")
-        found[field] = None if key is None else _numpy(prediction[key])
-    vectors = np.asarray(found["vectors"], dtype=np.float32)
+            raise MissingFieldError(
+                source,
+                field,
+                f"prediction needs one of the keys {names}; it has {sorted(map(str, prediction))}",
+            )
+        found[field] = key
+    vectors = _numbers(prediction[found["vectors"]], np.float32, found["vectors"], source)
     if vectors.ndim != 3 or vectors.shape[-1] != 2:
-        raise ValueError(f"vectors must have shape (N, P, 2), got {vectors.shape}")
+        raise DataFormatError(
+            source, found["vectors"], f"vectors must have shape (N, P, 2), got {vectors.shape}"
+        )
     n = len(vectors)
-    labels = np.asarray(found["labels"], dtype=np.int64).reshape(-1)
+    labels = _numbers(prediction[found["labels"]], np.float64, found["labels"], source).reshape(-1)
+    fractional = labels[labels != np.round(labels)]
+    if len(fractional):
+        raise DataFormatError(
+            source, found["labels"], f"labels must be integer ids, got {fractional[:5].tolist()}"
+        )
+    labels = labels.astype(np.int64)
     scores = (
         np.ones(n, np.float32)
         if found["scores"] is None
-        else np.asarray(found["scores"], np.float32).reshape(-1)
+        else _numbers(prediction[found["scores"]], np.float32, found["scores"], source).reshape(-1)
     )
     if labels.shape != (n,) or scores.shape != (n,):
-        raise ValueError(f"labels and scores must have shape ({n},), got {labels.shape} and {scores.shape}")
+        raise DataFormatError(
+            source,
+            found["labels"] if labels.shape != (n,) else found["scores"],
+            f"labels and scores must have shape ({n},), got {labels.shape} and {scores.shape}",
+        )
     inverse = {label: cls for cls, label in LAYOUT_LABELS[layout].items()}
     unknown = sorted(set(labels.tolist()) - set(inverse))
     if unknown:
-        raise ValueError(f"labels {unknown} are not {layout.value} ids {sorted(inverse)}")
+        raise DataFormatError(
+            source, found["labels"], f"labels {unknown} are not {layout.value} ids {sorted(inverse)}"
+        )
     classes = np.array([int(inverse[label]) for label in labels.tolist()], dtype=np.int64)
     return ElementArrays(points=vectors, classes=classes, scores=scores, mask=np.ones(n, dtype=bool))

@@ -21,7 +21,8 @@ the unit from the data (the heading of moving vehicles and cyclists against thei
 motion), the scene records it in ``attributes["heading_unit"]``, and headings are stored in
 radians wrapped to (-pi, pi]. A file whose unit cannot be told is refused, never guessed.
 
-Bad input raises :class:`WomdFormatError` (a ``ValueError``) naming the file and the field.
+Bad input raises :class:`WomdFormatError` (a
+:class:`~mapdiffusion.data.errors.DataFormatError`) naming the file and the field.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from mapdiffusion.data.errors import DataFormatError
 from mapdiffusion.data.schema import (
     AgentType,
     ElementClass,
@@ -83,13 +85,8 @@ _CONTRAST = 3.0
 _NUMBER = frozenset({int, float})
 
 
-class WomdFormatError(ValueError):
+class WomdFormatError(DataFormatError):
     """A WOMD JSON file that cannot be read; the message names the file and the field."""
-
-    def __init__(self, path: str | Path, field: str, problem: str) -> None:
-        super().__init__(f"{path}: field {field!r}: {problem}")
-        self.path = Path(path)
-        self.field = field
 
 
 def _stem(path: Path) -> str:
@@ -235,7 +232,10 @@ def _floats(values: list, field: str, path: Path) -> np.ndarray:
     if not kinds <= _NUMBER:
         wrong = sorted(k.__name__ for k in kinds - _NUMBER)
         raise WomdFormatError(path, field, f"expected numbers, got {', '.join(wrong)}")
-    return np.asarray(values, dtype=np.float64)
+    try:
+        return np.asarray(values, dtype=np.float64)
+    except OverflowError:  # an integer beyond float64
+        raise WomdFormatError(path, field, "has a number too large for a float") from None
 
 
 def _xy(points: Any, field: str, path: Path, length: int | None = None) -> np.ndarray:
@@ -267,7 +267,13 @@ def _size(obj: dict, key: str, field: str, path: Path) -> float:
         return math.nan
     if type(value) not in _NUMBER:
         raise WomdFormatError(path, f"{field}.{key}", f"expected a number, got {type(value).__name__}")
-    return float(value)
+    try:
+        size = float(value)
+    except OverflowError:  # an integer beyond float64
+        size = math.inf
+    if math.isinf(size):  # NaN is the schema's "unknown", as for a missing size
+        raise WomdFormatError(path, f"{field}.{key}", f"expected a finite size (m), got {value}")
+    return size
 
 
 def _index(value: Any, field: str, path: Path, num_agents: int) -> int:
