@@ -14,8 +14,12 @@ FORMAT_VERSION = 1
 checkpoints from a newer format instead of misreading them."""
 
 
-def save_checkpoint(model, path: str | Path) -> None:
-    """Save a :class:`~mapdiffusion.MapDiffusion` to ``path`` (a ``.safetensors`` file)."""
+def save_checkpoint(model, path: str | Path, extra: dict[str, object] | None = None) -> None:
+    """Save a :class:`~mapdiffusion.MapDiffusion` to ``path`` (a ``.safetensors`` file).
+
+    ``extra`` adds JSON-serialisable metadata (for instance the training config), returned by
+    :func:`read_metadata` under ``"extra"``.
+    """
     from safetensors.torch import save_file
 
     state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
@@ -25,6 +29,8 @@ def save_checkpoint(model, path: str | Path) -> None:
         "library_version": __version__,
         "config": json.dumps(model.config.to_dict()),
     }
+    if extra:
+        metadata["extra"] = json.dumps(extra)
     save_file(state, str(path), metadata=metadata)
 
 
@@ -32,11 +38,19 @@ def read_metadata(path: str | Path) -> dict:
     """The metadata of a checkpoint: format, versions and config (as a dict)."""
     from safetensors import safe_open
 
-    with safe_open(str(path), framework="pt") as f:
-        meta = dict(f.metadata() or {})
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = dict(f.metadata() or {})
+    except Exception as e:  # safetensors raises its own error type for a corrupt header
+        raise ValueError(
+            f"{path} is not a readable safetensors checkpoint ({type(e).__name__}: {e})"
+        ) from None
     if meta.get("format") != "mapdiffusion":
         raise ValueError(f"{path} is not a mapdiffusion checkpoint (metadata format={meta.get('format')!r})")
     meta["config"] = json.loads(meta["config"])
+    meta["extra"] = json.loads(meta.get("extra", "{}"))
     meta["format_version"] = int(meta["format_version"])
     return meta
 

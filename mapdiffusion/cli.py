@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 
 
@@ -22,6 +23,59 @@ def _bench_predict(args) -> None:
     from mapdiffusion.bench import predict_bench
 
     predict_bench.main(args)
+
+
+def _train_refiner(args) -> None:
+    from mapdiffusion.training import FIELD_DOCS, load_train_config, train_refiner
+
+    if args.print_config:
+        from mapdiffusion.training import TrainConfig
+
+        defaults = TrainConfig().to_dict()
+        for key, doc in FIELD_DOCS.items():
+            section, name = key.split(".")
+            print(f"{key} = {json.dumps(defaults[section][name])}  # {doc}")
+        return
+    overrides = list(args.set or [])
+    for flag, key in (
+        ("data", "data.root"),
+        ("online", "data.online"),
+        ("ground_truth", "data.ground_truth"),
+    ):
+        if getattr(args, flag) is not None:
+            overrides.append(f"{key}={json.dumps(getattr(args, flag))}")
+    if args.steps is not None:
+        overrides.append(f"schedule.steps={args.steps}")
+    if args.out is None:
+        raise SystemExit("train-refiner: --out is required")
+    try:
+        config = load_train_config(args.config, overrides)
+    except ValueError as e:
+        raise SystemExit(f"train-refiner: {e}") from None
+    try:
+        result = train_refiner(config, args.out, resume=args.resume, progress=not args.no_progress)
+    except (ValueError, FileNotFoundError, FileExistsError) as e:  # bad data or a bad --out: no traceback
+        raise SystemExit(f"train-refiner: {e}") from None
+    if result.stopped_by is not None:
+        raise SystemExit(128 + result.stopped_by)
+
+
+def _refine(args) -> None:
+    from mapdiffusion.refine_file import refine_result_file
+
+    try:
+        refine_result_file(
+            args.checkpoint,
+            args.input,
+            args.out,
+            layout=args.layout,
+            batch_size=args.batch_size,
+            num_steps=args.num_steps,
+            spread=args.spread,
+            progress=not args.no_progress,
+        )
+    except (ValueError, FileNotFoundError) as e:  # a bad file or argument: the message, no traceback
+        raise SystemExit(f"refine: {e}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -74,6 +128,39 @@ def build_parser() -> argparse.ArgumentParser:
         help="only the map-reliance rows: each predictor fed no map, the ground truth, the online map",
     )
     p.set_defaults(func=_bench_predict)
+    p = sub.add_parser(
+        "train-refiner",
+        help="train a refiner on a data folder (simulated online maps) or on paired result files",
+    )
+    p.add_argument(
+        "--config", default=None, help="JSON config (sections model, data, schedule); defaults when absent"
+    )
+    p.add_argument(
+        "--data", default=None, help="(a) a data folder of any layout the readers know (data.root)"
+    )
+    p.add_argument(
+        "--online", default=None, help="(b) an online MapTR / StreamMapNet result file (data.online)"
+    )
+    p.add_argument("--ground-truth", default=None, help="(b) its ground truth (data.ground_truth)")
+    p.add_argument("--steps", type=int, default=None, help="schedule.steps")
+    p.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE", help="override one config field")
+    p.add_argument("--out", default=None, help="output folder: state.pt, metrics.jsonl, refiner.safetensors")
+    p.add_argument("--resume", action="store_true", help="carry on from the state.pt in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--print-config", action="store_true", help="print every config field, its default and meaning"
+    )
+    p.set_defaults(func=_train_refiner)
+    p = sub.add_parser("refine", help="refine a MapTR / StreamMapNet result file with a trained refiner")
+    p.add_argument("--checkpoint", required=True, help="a refiner checkpoint (refiner.safetensors)")
+    p.add_argument("--input", required=True, help="the result file to refine")
+    p.add_argument("--out", required=True, help="where to write the refined file (same layout)")
+    p.add_argument("--layout", choices=["maptr", "streammapnet"], default=None, help="detected when absent")
+    p.add_argument("--batch-size", type=int, default=32, help="samples per refine call")
+    p.add_argument("--num-steps", type=int, default=1, help="denoising steps from the deterministic start")
+    p.add_argument("--spread", action="store_true", help="add each point's predicted error (m) as 'spread'")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_refine)
     return parser
 
 

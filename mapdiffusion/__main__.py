@@ -1,0 +1,5 @@
+"""``python -m mapdiffusion``: the console script."""
+
+from mapdiffusion.cli import main
+
+main()

@@ -1,0 +1,348 @@
+"""``train_refiner``: the training loop of ``mapdiffusion train-refiner``, resumable and data-parallel.
+
+* **Resume.** ``state.pt`` in the output folder holds the weights, the optimiser, the scheduler,
+  every RNG state and the data position; it is written every ``checkpoint_every`` steps, at the end,
+  and when the process gets SIGTERM or SIGINT (after the step in flight). ``resume=True`` carries
+  on from it and gives, on CPU, the same weights bit for bit as a run that was never stopped.
+* **Data parallel.** Under ``torchrun`` (``WORLD_SIZE > 1``) every rank trains a
+  DistributedDataParallel copy (gloo on CPU, nccl on GPUs) on its share of each global batch, which
+  a :class:`~torch.utils.data.DistributedSampler` per rank deals out; rank 0 alone writes. The random
+  draws of a step (noise, steps, flips) are made for the global batch on every rank and each rank
+  takes its rows, so with ``model.loss_reduction = "sum"`` (a per-scene loss) the averaged update
+  equals one process on the whole global batch. With ``"mean"`` each rank averages over its own
+  points, as data-parallel training of a per-point mean always does.
+
+The data order is a pure function of ``(seed, epoch)``, so the data position is the step count.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import random
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from mapdiffusion.checkpoint import save_checkpoint
+from mapdiffusion.diffusion import LossDraws, MapDiffusion
+from mapdiffusion.training.config import TrainConfig
+from mapdiffusion.training.pairs import TrainingPairs, build_pairs
+
+log = logging.getLogger(__name__)
+
+STATE_FILE = "state.pt"
+REFINER_FILE = "refiner.safetensors"
+METRICS_FILE = "metrics.jsonl"
+
+
+@dataclass
+class TrainResult:
+    """What a run did: the steps done, whether a signal stopped it (its number), the files it wrote."""
+
+    steps_done: int
+    stopped_by: int | None
+    refiner: Path | None
+    state: Path
+    validation: dict | None
+
+
+class _Loss(nn.Module):
+    """The loss as a forward pass, so DistributedDataParallel sees it."""
+
+    def __init__(self, model: MapDiffusion) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, online, gt, mask, classes, draws: LossDraws) -> torch.Tensor:
+        return self.model.loss(online, gt, element_mask=mask, element_class=classes, draws=draws)
+
+
+@dataclass(frozen=True)
+class _Dist:
+    rank: int = 0
+    world: int = 1
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            torch.distributed.barrier()
+
+
+def _init_distributed() -> _Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return _Dist()
+    dist = torch.distributed
+    cuda = torch.cuda.is_available()
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if cuda else "gloo")
+    device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0"))) if cuda else torch.device("cpu")
+    if cuda:
+        torch.cuda.set_device(device)
+    return _Dist(dist.get_rank(), dist.get_world_size(), device)
+
+
+def _rank_batches(n: int, dist: _Dist, seed: int, epoch: int, batch: int) -> list[np.ndarray]:
+    """Every rank's index list of ``epoch`` (its DistributedSampler), cut into batches."""
+    from torch.utils.data import DistributedSampler
+
+    out = []
+    for r in range(dist.world):
+        sampler = DistributedSampler(range(n), num_replicas=dist.world, rank=r, shuffle=True, seed=seed)
+        sampler.set_epoch(epoch)
+        idx = np.fromiter(iter(sampler), dtype=np.int64)
+        out.append([idx[s : s + batch] for s in range(0, len(idx), batch)])
+    return out
+
+
+def _steps_per_epoch(n: int, dist: _Dist, batch: int) -> int:
+    per_rank = -(-n // dist.world)
+    return -(-per_rank // batch)
+
+
+def _global_batch(per_rank: list[list[np.ndarray]], k: int) -> np.ndarray:
+    """Batch ``k`` of every rank interleaved: rank ``r``'s row ``j`` sits at ``r + world·j``, so each
+    rank's rows of the global batch are ``[r::world]``."""
+    return np.stack([b[k] for b in per_rank], axis=1).reshape(-1)
+
+
+def _rng_state(gen: torch.Generator) -> dict:
+    return {
+        "generator": gen.get_state(),
+        "torch": torch.get_rng_state(),
+        "numpy": np.random.get_state(),
+        "python": random.getstate(),
+    }
+
+
+def _set_rng_state(state: dict, gen: torch.Generator) -> None:
+    gen.set_state(state["generator"])
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+def _atomic_save(obj: object, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+@torch.no_grad()
+def validation_metric(model: MapDiffusion, pairs: TrainingPairs, batch: int = 64) -> dict:
+    """Mean point distance (m) to the ground truth of the one-step deterministic refinement and of
+    the online map itself, over the valid elements of ``pairs``."""
+    was_training = model.training
+    model.eval()
+    dev = next(model.parameters()).device
+    err_ref = err_on = count = 0.0
+    for s in range(0, len(pairs), batch):
+        on = torch.as_tensor(pairs.online[s : s + batch], device=dev)
+        gt = torch.as_tensor(pairs.gt[s : s + batch], device=dev)
+        m = torch.as_tensor(pairs.mask[s : s + batch], device=dev)
+        cls = torch.as_tensor(pairs.classes[s : s + batch], device=dev)
+        out = model.refine(on, element_mask=m, element_class=cls).refined
+        err_ref += float((out - gt).norm(dim=-1)[m].sum())
+        err_on += float((on - gt).norm(dim=-1)[m].sum())
+        count += float(m.sum()) * on.shape[2]
+    model.train(was_training)
+    count = max(count, 1.0)
+    return {"val_l2_m": err_ref / count, "val_online_l2_m": err_on / count}
+
+
+class _Signals:
+    """SIGTERM / SIGINT set a flag the loop reads after each step (then it checkpoints and stops)."""
+
+    def __init__(self) -> None:
+        self.received: int | None = None
+        self._old: dict = {}
+
+    def __enter__(self) -> _Signals:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                self._old[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread: leave the handlers alone
+                pass
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        self.received = signum
+
+    def __exit__(self, *exc) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=total, initial=initial, desc="train-refiner", unit="step", dynamic_ncols=True)
+
+
+def train_refiner(
+    config: TrainConfig, out_dir: str | Path, resume: bool = False, progress: bool = True
+) -> TrainResult:
+    """Train the refiner ``config`` describes; write ``state.pt``, ``metrics.jsonl`` and, when all
+    steps are done, ``refiner.safetensors`` (the model with its config and the training config).
+
+    Raises:
+        FileExistsError: ``out_dir`` holds a run and ``resume`` is False.
+        FileNotFoundError: ``resume`` without a run in ``out_dir``.
+        ValueError: the state was written by another config or other data.
+    """
+    out = Path(out_dir)
+    state_path = out / STATE_FILE
+    if state_path.exists() and not resume:
+        raise FileExistsError(
+            f"{out} holds a run ({STATE_FILE}); pass --resume to carry on, or choose another --out"
+        )
+    if resume and not state_path.exists():
+        raise FileNotFoundError(f"--resume: {out} holds no {STATE_FILE} to resume from")
+    dist = _init_distributed()
+    sched_cfg = config.schedule
+    if dist.main:
+        out.mkdir(parents=True, exist_ok=True)
+    # rank 0 builds the patch cache first; the others then read it
+    pairs = build_pairs(config.data, out / "patch_cache", seed=sched_cfg.seed) if dist.main else None
+    dist.barrier()
+    if pairs is None:
+        pairs = build_pairs(config.data, out / "patch_cache", seed=sched_cfg.seed)
+    train, val = pairs.split(config.data.val_fraction, sched_cfg.seed)
+
+    torch.manual_seed(sched_cfg.seed)
+    model = MapDiffusion(config.model.build()).to(dist.device)
+    model.train()
+    loss_module: nn.Module = _Loss(model)
+    if dist.world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        loss_module = DistributedDataParallel(loss_module, find_unused_parameters=True)
+    opt = torch.optim.AdamW(model.parameters(), lr=sched_cfg.lr, weight_decay=sched_cfg.weight_decay)
+    from mapdiffusion.bench.map_methods import one_cycle
+
+    sched = one_cycle(opt, sched_cfg.lr, sched_cfg.steps)
+    gen = torch.Generator().manual_seed(sched_cfg.seed)
+    spe = _steps_per_epoch(len(train), dist, sched_cfg.batch_size)
+    position = {"num_train": len(train), "world": dist.world, "batch_size": sched_cfg.batch_size}
+    step = 0
+    if resume:
+        state = torch.load(state_path, map_location="cpu", weights_only=False)
+        if state["config"] != config.to_dict():
+            raise ValueError(f"{state_path} was written by another config; resume with the config it holds")
+        if state["position"]["data"] != position:
+            raise ValueError(
+                f"{state_path} was written on other data or another world size: {state['position']['data']}"
+            )
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        _set_rng_state(state["rng"], gen)
+        step = state["position"]["step"]
+        log.info("resumed %s at step %d of %d", out, step, sched_cfg.steps)
+
+    def save_state() -> None:
+        if dist.main:
+            _atomic_save(
+                {
+                    "model": model.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(),
+                    "rng": _rng_state(gen),
+                    "position": {"step": step, "epoch": step // spe, "batch": step % spe, "data": position},
+                    "config": config.to_dict(),
+                },
+                state_path,
+            )
+        dist.barrier()
+
+    t_lat = model.codec.latent_dim
+    bar = _progress(sched_cfg.steps, step, progress and dist.main)
+    started, metrics = time.perf_counter(), None
+    with _Signals() as signals:
+        per_rank, epoch = None, -1
+        while step < sched_cfg.steps:
+            if step // spe != epoch:
+                epoch = step // spe
+                per_rank = _rank_batches(len(train), dist, sched_cfg.seed, epoch, sched_cfg.batch_size)
+            idx = _global_batch(per_rank, step % spe)
+            valid = train.mask[idx]
+            n = int(np.flatnonzero(valid.any(0)).max(initial=0)) + 1
+            flip = (
+                torch.rand(len(idx), generator=gen) < 0.5
+                if sched_cfg.flip
+                else torch.zeros(len(idx), dtype=torch.bool)
+            )
+            draws = model.draw_loss(
+                (len(idx), n, train.online.shape[2], t_lat), gen, sched_cfg.deterministic_fraction
+            )
+            mine = slice(dist.rank, None, dist.world)
+            local = idx[mine]
+            sign = torch.ones(len(local), 1, 1, 2)
+            sign[flip[mine], ..., 1] = -1.0
+            dev = dist.device
+            loss = loss_module(
+                (torch.as_tensor(train.online[local, :n]) * sign).to(dev),
+                (torch.as_tensor(train.gt[local, :n]) * sign).to(dev),
+                torch.as_tensor(train.mask[local, :n]).to(dev),
+                torch.as_tensor(train.classes[local, :n]).to(dev),
+                draws.rows(mine),
+            )
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), sched_cfg.grad_clip)
+            opt.step()
+            sched.step()
+            step += 1
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+            if dist.main and val is not None and (step % sched_cfg.val_every == 0 or step == sched_cfg.steps):
+                metrics = {"step": step, "loss": float(loss.detach()), **validation_metric(model, val)}
+                with open(out / METRICS_FILE, "a", encoding="utf-8") as f:
+                    f.write(json.dumps(metrics) + "\n")
+                log.info("step %d: %s", step, metrics)
+            stop = _agree(signals.received, dist)
+            if stop is not None or step % sched_cfg.checkpoint_every == 0 or step == sched_cfg.steps:
+                save_state()
+            if stop is not None:
+                log.warning("stopped by signal %d at step %d; carry on with --resume", stop, step)
+                if bar is not None:
+                    bar.close()
+                return TrainResult(step, stop, None, state_path, metrics)
+    if bar is not None:
+        bar.close()
+    refiner = out / REFINER_FILE
+    if dist.main:
+        report = {"train_config": config.to_dict(), "data": train.report, "steps": step}
+        save_checkpoint(model, refiner, extra=report)
+        seconds = time.perf_counter() - started
+        (out / "train_report.json").write_text(
+            json.dumps({**report, "seconds": seconds, "validation": metrics}, indent=1)
+        )
+        log.info("wrote %s (%d steps, %.0f s)", refiner, step, seconds)
+    dist.barrier()
+    return TrainResult(step, None, refiner, state_path, metrics)
+
+
+def _agree(received: int | None, dist: _Dist) -> int | None:
+    """The signal any rank received (every rank must stop at the same step)."""
+    if dist.world == 1:
+        return received
+    flag = torch.tensor([received or 0], dtype=torch.long, device=dist.device)
+    torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+    return int(flag) or None

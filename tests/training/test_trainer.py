@@ -1,0 +1,161 @@
+"""train-refiner end to end: a real SIGTERM and a resume that matches the uninterrupted run bit for
+bit, two gloo processes that match one process on the doubled batch, and a refine round trip."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from mapdiffusion import MapDiffusion
+from mapdiffusion.checkpoint import load_checkpoint, read_metadata, save_checkpoint
+from mapdiffusion.data.result_files import read_result_file
+from mapdiffusion.refine_file import refine_result_file
+from mapdiffusion.training import load_train_config, train_refiner
+
+from .conftest import write_pair
+
+TINY = {"hidden_dim": 16, "depth": 1, "num_heads": 2, "neighbours": 4}
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def _config(tmp_path: Path, model: dict, schedule: dict, samples: int = 8, val: float = 0.0) -> Path:
+    on, gt = write_pair(tmp_path, samples)
+    cfg = {
+        "model": {**TINY, **model},
+        "data": {"online": str(on), "ground_truth": str(gt), "val_fraction": val},
+    }
+    cfg["schedule"] = schedule
+    path = tmp_path / "cfg.json"
+    path.write_text(json.dumps(cfg))
+    return path
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "mapdiffusion", "train-refiner", "--no-progress", *args]
+
+
+def _weights(folder: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(folder / "refiner.safetensors"))
+
+
+@pytest.mark.slow
+def test_sigterm_then_resume_equals_the_uninterrupted_run(tmp_path):
+    steps = 400
+    cfg = _config(
+        tmp_path,
+        {"trust": True},
+        {"steps": steps, "batch_size": 2, "val_every": 10, "checkpoint_every": 10_000},
+        samples=10,
+        val=0.2,
+    )
+    subprocess.run(_cli("--config", str(cfg), "--out", str(tmp_path / "whole")), env=ENV, check=True)
+    proc = subprocess.Popen(_cli("--config", str(cfg), "--out", str(tmp_path / "cut")), env=ENV)
+    metrics = tmp_path / "cut" / "metrics.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None and not metrics.exists():
+        time.sleep(0.02)  # the first validation row says the loop (and its signal handlers) runs
+    assert proc.poll() is None, "the run finished before it could be stopped: raise steps"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(60) == 128 + signal.SIGTERM
+    stopped_at = torch.load(tmp_path / "cut" / "state.pt", weights_only=False)["position"]["step"]
+    assert 10 <= stopped_at < steps and not (tmp_path / "cut" / "refiner.safetensors").exists()
+    subprocess.run(
+        _cli("--config", str(cfg), "--out", str(tmp_path / "cut"), "--resume"), env=ENV, check=True
+    )
+    whole, cut = _weights(tmp_path / "whole"), _weights(tmp_path / "cut")
+    assert whole.keys() == cut.keys()
+    for k in whole:
+        assert torch.equal(whole[k], cut[k]), k
+    rows = [json.loads(line) for line in metrics.read_text().splitlines()]
+    assert [r["step"] for r in rows] == list(range(10, steps + 1, 10))  # no step validated twice
+    assert rows == [
+        json.loads(line) for line in (tmp_path / "whole" / "metrics.jsonl").read_text().splitlines()
+    ]
+
+
+def test_a_run_refuses_to_overwrite_and_resume_checks_its_config(tmp_path):
+    cfg = load_train_config(_config(tmp_path, {}, {"steps": 4, "batch_size": 4, "val_every": 2}))
+    train_refiner(cfg, tmp_path / "run", progress=False)
+    meta = read_metadata(tmp_path / "run" / "refiner.safetensors")
+    assert meta["extra"]["train_config"] == cfg.to_dict()
+    with pytest.raises(FileExistsError, match="--resume"):
+        train_refiner(cfg, tmp_path / "run", progress=False)
+    other = load_train_config(tmp_path / "cfg.json", ["schedule.lr=0.01"])
+    with pytest.raises(ValueError, match="another config"):
+        train_refiner(other, tmp_path / "run", resume=True, progress=False)
+    with pytest.raises(FileNotFoundError, match="no state.pt"):
+        train_refiner(cfg, tmp_path / "fresh", resume=True, progress=False)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_two_gloo_ranks_equal_one_process_on_the_doubled_batch(tmp_path):
+    model = {"trust": False, "loss_reduction": "sum"}
+    sched = {"steps": 4, "checkpoint_every": 2, "val_every": 100}
+    (tmp_path / "a").mkdir()
+    single = _config(tmp_path / "a", model, {**sched, "batch_size": 4})
+    double = tmp_path / "b.json"
+    raw = json.loads(single.read_text())
+    raw["schedule"]["batch_size"] = 2
+    double.write_text(json.dumps(raw))
+    subprocess.run(_cli("--config", str(single), "--out", str(tmp_path / "one")), env=ENV, check=True)
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--nnodes=1"]
+    torchrun += [f"--master_port={_free_port()}", "-m", "mapdiffusion", "train-refiner", "--no-progress"]
+    subprocess.run(
+        [*torchrun, "--config", str(double), "--out", str(tmp_path / "two")], env=ENV, check=True, timeout=300
+    )
+    one, two = _weights(tmp_path / "one"), _weights(tmp_path / "two")
+    torch.manual_seed(0)
+    init = MapDiffusion(load_train_config(single).model.build()).state_dict()
+    assert any(not torch.equal(one[k], init[k]) for k in one)  # the steps did move the weights
+    for k in one:
+        torch.testing.assert_close(two[k], one[k], rtol=1e-5, atol=1e-6)
+    reloaded = load_checkpoint(tmp_path / "two" / "refiner.safetensors")  # rank 0's file loads in one process
+    assert isinstance(reloaded, MapDiffusion)
+    assert torch.load(tmp_path / "two" / "state.pt", weights_only=False)["position"]["data"]["world"] == 2
+
+
+@pytest.mark.parametrize("layout", ["streammapnet", "maptr"])
+def test_refine_with_a_fresh_refiner_returns_the_file_exactly(tmp_path, layout):
+    on, _ = write_pair(tmp_path, 5, layout)
+    cfg = load_train_config(None, ['data.root="x"', "model.trust=false"])
+    save_checkpoint(MapDiffusion(cfg.model.build()), tmp_path / "fresh.safetensors")
+    report = refine_result_file(
+        tmp_path / "fresh.safetensors", on, tmp_path / "out.json", batch_size=2, progress=False
+    )
+    assert report["samples"] == 5
+    assert json.loads((tmp_path / "out.json").read_text()) == json.loads(on.read_text())
+
+
+def test_refine_writes_a_spread_and_refuses_without_a_head(tmp_path):
+    on, _ = write_pair(tmp_path, 3)
+    cfg = load_train_config(None, ['data.root="x"'])
+    save_checkpoint(MapDiffusion(cfg.model.build()), tmp_path / "head.safetensors")
+    refine_result_file(tmp_path / "head.safetensors", on, tmp_path / "out.json", spread=True, progress=False)
+    raw = json.loads((tmp_path / "out.json").read_text())
+    result = read_result_file(on)
+    for token, sample in result.samples.items():
+        spread = raw["results"][token]["spread"]
+        assert [len(s) for s in spread] == [len(p) for p in sample.points]
+        assert all(v > 0 for s in spread for v in s)
+    bare = load_train_config(None, ['data.root="x"', "model.trust=false"])
+    save_checkpoint(MapDiffusion(bare.model.build()), tmp_path / "bare.safetensors")
+    with pytest.raises(ValueError, match="trust head"):
+        refine_result_file(
+            tmp_path / "bare.safetensors", on, tmp_path / "o.json", spread=True, progress=False
+        )
