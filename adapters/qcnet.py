@@ -10,7 +10,11 @@ subset of three stages refines what the encoder sees:
   edges into every polygon ``(B targets, N in-degree, 1, D)`` (refiners with ``min_points=1``,
   permutation-equivariant across N);
 * ``"cart"``: the point positions (and orientations), before the encoder runs, as ordered point
-  sequences; the caller's ``HeteroData`` is shallow-copied, never modified.
+  sequences; every field QCNet derives from the points (segment magnitudes and heights, point
+  orientations when cart does not refine them, polygon poses) is then recomputed from the refined
+  points (:func:`~mapdiffusion.adapters.qcnet_relations.apply_cart`), so the encoder, its
+  descriptors and its pl2pl radius graph see one consistent map. The caller's ``HeteroData`` is
+  shallow-copied, never modified.
 
 Refinement keeps the autograd graph, so the host's loss trains the refiners jointly
 (``host_gradient`` scales that share; an unconstrained host loss can pull the refined rows away
@@ -23,15 +27,17 @@ same ``HeteroData`` under :data:`GT_KEYS` (``with_ground_truth`` puts it there):
     data['map_polygon']['gt_orientation'] (N_pl,)    rad
 
 Freshly built refiners leave the encoder's outputs bit for bit unchanged, and so does
-:meth:`QCNetMapDiffusion.remove`. Wrapping a host takes about ten lines::
+:meth:`QCNetMapDiffusion.remove`. Each refiner's codec scale comes from the host (``pl2pl_radius``)
+or the data (:func:`fit_scales` on a batch: distances and the scene's extent), never from an ego
+crop the host may not use (:mod:`~mapdiffusion.adapters.qcnet_stages`). Wrapping a host takes about
+ten lines::
 
-    from mapdiffusion.adapters.qcnet import default_diffusion, wrap_map_encoder
+    from mapdiffusion.adapters.qcnet import wrap_map_encoder
 
     encoder = model.encoder.map_encoder            # the host's QCNetMapEncoder instance
-    stages = ("pt2pl", "pl2pl")
-    handle = wrap_map_encoder(
-        encoder, {s: default_diffusion(s, encoder.input_dim) for s in stages}, stages=stages
-    )
+    # fresh refiners, their scales from the host and a representative batch (or pass your own
+    # {stage: default_diffusion(stage, encoder=encoder, data=batch, hidden_dim=...)})
+    handle = wrap_map_encoder(encoder, stages=("pt2pl", "pl2pl"), data=batch)
     optimizer = torch.optim.AdamW([*model.parameters(), *handle.parameters()], lr=5e-4)
     # a training step; data carries the GT map under map_point/map_polygon gt_position, gt_orientation
     loss = host_loss(model(data), data) + handle.diffusion_loss(data)
@@ -61,6 +67,7 @@ from .qcnet_ground_truth import (
     with_ground_truth,
 )
 from .qcnet_layout import PaddedLayout
+from .qcnet_online import GT_POINT_VALID, GT_POLYGON_VALID, MatchReport, OnlineMapFields, online_map_fields
 from .qcnet_relations import (
     PL2PL_MAX_NUM_NEIGHBORS,
     Relation,
@@ -71,20 +78,25 @@ from .qcnet_relations import (
     polar_order,
     pt2pl_relation,
 )
-from .qcnet_stages import default_diffusion, scale_advice, validate_stage
-
-STAGES = ("cart", "pt2pl", "pl2pl")
+from .qcnet_stages import STAGES, default_diffusion, fit_scales, host_scales, scale_advice, validate_stage
 
 __all__ = [
     "GT_KEYS",
     "GT_POINT_ORIENTATION",
     "GT_POINT_POSITION",
+    "GT_POINT_VALID",
     "GT_POLYGON_ORIENTATION",
     "GT_POLYGON_POSITION",
+    "GT_POLYGON_VALID",
+    "MatchReport",
+    "OnlineMapFields",
     "STAGES",
     "QCNetMapDiffusion",
     "StageRows",
     "default_diffusion",
+    "fit_scales",
+    "host_scales",
+    "online_map_fields",
     "with_ground_truth",
     "wrap_map_encoder",
 ]
@@ -107,6 +119,15 @@ class StageRows:
     online: torch.Tensor
     refined: torch.Tensor
     target: torch.Tensor | None
+
+
+def _check_encoder(encoder: object) -> None:
+    missing = [a for a in _ENCODER_ATTRIBUTES if not hasattr(encoder, a)]
+    if not isinstance(encoder, nn.Module) or missing:
+        raise TypeError(
+            "encoder must be a QCNetMapEncoder-like nn.Module with attributes "
+            f"{_ENCODER_ATTRIBUTES}; {type(encoder).__name__} lacks {missing}"
+        )
 
 
 def _continuous_inputs(args: tuple, kwargs: dict) -> torch.Tensor:
@@ -155,12 +176,7 @@ class QCNetMapDiffusion(nn.Module):
         host_gradient: float = 1.0,
     ) -> None:
         super().__init__()
-        missing = [a for a in _ENCODER_ATTRIBUTES if not hasattr(encoder, a)]
-        if not isinstance(encoder, nn.Module) or missing:
-            raise TypeError(
-                "encoder must be a QCNetMapEncoder-like nn.Module with attributes "
-                f"{_ENCODER_ATTRIBUTES}; {type(encoder).__name__} lacks {missing}"
-            )
+        _check_encoder(encoder)
         if start not in ("deterministic", "noised"):
             raise ValueError(f"start must be 'deterministic' or 'noised', got {start!r}")
         if not isinstance(num_steps, int) or num_steps < 1:
@@ -371,8 +387,12 @@ class QCNetMapDiffusion(nn.Module):
                 continue
             online = layout.gather(self._codec_order(stage, relation.rows))
             target = layout.gather(self._codec_order(stage, relation.target))
+            point_mask = layout.point_mask
+            valid = _rows_with_ground_truth(stage, data, relation.edge_index)
+            if valid is not None:  # rows of online elements no ground truth matched are not trained
+                point_mask = point_mask & layout.gather(valid[:, None].to(online.dtype))[..., 0].bool()
             total = total + self.diffusion[stage].loss(
-                online, target, layout.element_mask, layout.point_mask, generator=generator
+                online, target, layout.element_mask, point_mask, generator=generator
             )
         return total
 
@@ -403,13 +423,35 @@ class QCNetMapDiffusion(nn.Module):
         return StageRows(relation.rows + shift, refined + shift, target)
 
 
+def _rows_with_ground_truth(stage: str, data: HeteroData, edge_index: torch.Tensor) -> torch.Tensor | None:
+    """``(E,)`` bool: the stage's rows whose points and polygons all have a ground truth, from the
+    ``gt_valid`` fields (:data:`GT_POINT_VALID`, :data:`GT_POLYGON_VALID`) that
+    :func:`online_map_fields` writes; None when ``data`` has none (every row has one)."""
+    node_pt, key_pt = GT_POINT_VALID
+    node_pl, key_pl = GT_POLYGON_VALID
+    has_pt, has_pl = key_pt in data[node_pt], key_pl in data[node_pl]
+    if not (has_pt or has_pl):
+        return None
+    src, dst = edge_index
+    if stage == "pl2pl":
+        pl = data[node_pl][key_pl].bool() if has_pl else None
+        return None if pl is None else pl[src] & pl[dst]
+    valid = torch.ones(src.shape[0], dtype=torch.bool, device=src.device)
+    if has_pt:
+        valid = valid & data[node_pt][key_pt].bool()[src]
+    if has_pl:
+        valid = valid & data[node_pl][key_pl].bool()[dst]
+    return valid
+
+
 def wrap_map_encoder(
     encoder: nn.Module,
-    diffusion: MapDiffusion | Mapping[str, MapDiffusion],
+    diffusion: MapDiffusion | Mapping[str, MapDiffusion] | None = None,
     stages: Iterable[str] = ("pt2pl",),
     num_steps: int = 1,
     start: str = "deterministic",
     *,
+    data: HeteroData | None = None,
     check: bool = True,
     host_gradient: float = 1.0,
 ) -> QCNetMapDiffusion:
@@ -418,11 +460,15 @@ def wrap_map_encoder(
     Args:
         encoder: the host's ``QCNetMapEncoder`` instance (needs ``input_dim``, ``pl2pl_radius``,
             ``r_pt2pl_emb``, ``r_pl2pl_emb``; upstream's and mapdiffusion's reference have them).
-        diffusion: one :class:`~mapdiffusion.MapDiffusion` for a single stage, or a mapping
-            stage -> MapDiffusion covering exactly ``stages`` (see :func:`default_diffusion`).
+        diffusion: one :class:`~mapdiffusion.MapDiffusion` for a single stage, a mapping
+            stage -> MapDiffusion covering exactly ``stages`` (see :func:`default_diffusion`), or
+            None: a fresh ``default_diffusion(stage, encoder=encoder, data=data)`` per stage, its
+            codec scales from the host and the data.
         stages: any subset of ``("pt2pl", "pl2pl", "cart")``; empty wraps nothing.
         num_steps: denoising steps per refinement.
         start: ``"deterministic"`` (the online rows themselves at ``t_trunc``) or ``"noised"``.
+        data: with ``diffusion=None``, a representative batch to fit the codec scales on
+            (:func:`fit_scales`).
         check: at every forward, check that the host's descriptors (and pl2pl edges) match the
             adapter's recomputation, and raise if not.
         host_gradient: in ``[0, 1]``, the share of the host loss's gradient that trains the
@@ -433,13 +479,22 @@ def wrap_map_encoder(
 
     Raises:
         ValueError: an unknown or repeated stage, a mapping whose keys differ from ``stages``, one
-            MapDiffusion for several stages, or a refiner whose codec does not fit its stage.
+            MapDiffusion for several stages, a refiner whose codec does not fit its stage, or
+            ``data`` with a ``diffusion`` given.
         TypeError: ``encoder`` lacks QCNet's attributes or a refiner is not a MapDiffusion.
     """
     stages = tuple(stages) if not isinstance(stages, str) else (stages,)
     unknown = [s for s in stages if s not in STAGES]
     if unknown or len(set(stages)) != len(stages):
         raise ValueError(f"stages must be distinct names from {STAGES}, got {stages}")
+    if diffusion is None:
+        _check_encoder(encoder)
+        diffusion = {s: default_diffusion(s, encoder=encoder, data=data) for s in stages}
+    elif data is not None:
+        raise ValueError(
+            "data fits the scales of the default refiners wrap_map_encoder builds; with diffusion "
+            "given, fit them when building it: default_diffusion(stage, encoder=encoder, data=data)"
+        )
     if isinstance(diffusion, MapDiffusion):
         if len(stages) != 1:
             raise ValueError(

@@ -23,7 +23,19 @@ import copy
 import torch
 from torch_geometric.data import HeteroData
 
-PT2PL = ("map_point", "to", "map_polygon")
+from mapdiffusion.models.qcnet_fields import PT2PL
+
+__all__ = [
+    "GT_KEYS",
+    "GT_POINT_ORIENTATION",
+    "GT_POINT_POSITION",
+    "GT_POLYGON_ORIENTATION",
+    "GT_POLYGON_POSITION",
+    "PT2PL",
+    "field",
+    "gt_keys",
+    "with_ground_truth",
+]
 
 #: The ground-truth fields, stored beside the online map's with the same indexing (point ``i`` of the
 #: online map is point ``i`` of the ground truth): ``(node type, key)``. Positions ``(N, C)`` (m)

@@ -9,10 +9,12 @@ Each stage of :mod:`mapdiffusion.adapters.qcnet` refines one family of flat rows
   ``pl2pl_radius`` proximity graph, rebuilt here with the host's rule), laid out as the unordered
   set of edges into each target polygon (:func:`~mapdiffusion.adapters.qcnet_layout.set_layout`);
 * ``cart``: every point's position (m, centred on its scene) and optionally its orientation (rad),
-  laid out as the ordered point sequence of its polygon.
+  laid out as the ordered point sequence of its polygon; :func:`apply_cart` then recomputes every
+  field QCNet derives from the points, so the encoder sees one consistent refined map.
 
 The ground-truth rows are computed by the same formulas on the same rows (the same edges, the same
-points) from the ground-truth fields of :mod:`mapdiffusion.adapters.qcnet_ground_truth`.
+points) from the ground-truth fields of :mod:`mapdiffusion.adapters.qcnet_ground_truth`. The fields,
+descriptors and vocabularies are QCNet's, from :mod:`mapdiffusion.models.qcnet_fields`.
 """
 
 from __future__ import annotations
@@ -25,14 +27,20 @@ import torch
 from torch_geometric.data import Batch, HeteroData
 
 from mapdiffusion.graph import merge_edges, radius_graph, scatter_mean
-from mapdiffusion.models.angles import wrap_angle
-from mapdiffusion.models.qcnet_map_encoder import relative_descriptors
-from mapdiffusion.models.qcnet_vocab import PolygonToPolygonType
+from mapdiffusion.models.qcnet_fields import (
+    PL2PL,
+    PT2PL,
+    PolygonToPolygonType,
+    point_successors,
+    polygon_anchors,
+    relative_descriptors,
+    segment_magnitude,
+    segment_orientation,
+    wrap_angle,
+)
 
-from .qcnet_ground_truth import PT2PL, field
+from .qcnet_ground_truth import field
 from .qcnet_layout import PaddedLayout, sequence_layout, set_layout
-
-PL2PL = ("map_polygon", "to", "map_polygon")
 
 #: Default pl2pl neighbour cap, hard-coded upstream.
 PL2PL_MAX_NUM_NEIGHBORS = 300
@@ -193,27 +201,97 @@ def cart_relation(
     return Relation(layout, rows, rows_of(True, center) if gt else None, edge_index, center)
 
 
+def _turn(theta: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """``theta + delta`` (rad) on ``theta``'s branch: exactly ``theta`` where ``delta`` is 0, within
+    ``[-pi, pi]`` when ``theta`` is, and differentiable in both."""
+    two_pi = 2.0 * math.pi
+    turns = torch.round((theta + delta) / two_pi) - torch.round(theta / two_pi)
+    return theta + (delta - two_pi * turns)
+
+
 def apply_cart(
     data: HeteroData, relation: Relation, refined: torch.Tensor, input_dim: int, orientation: bool
 ) -> HeteroData:
-    """A shallow copy of ``data`` whose point positions (and orientations) are the refined rows.
+    """A shallow copy of ``data`` holding the refined points and every field QCNet derives from them.
 
-    Positions move by ``refined - rows`` (so an unchanged row leaves the position bit for bit);
-    columns beyond ``input_dim`` and points outside every polygon are kept. ``data`` and its
-    stores are not modified.
+    Positions move by ``refined - rows``; columns beyond ``input_dim`` and points outside every
+    polygon are kept. Then, by QCNet's definitions (:mod:`mapdiffusion.models.qcnet_fields`), each
+    derived field changes by as much as its definition changes from the online to the refined
+    points (so it *is* the definition on the refined points wherever the online field was the
+    definition on the online points, and an unchanged row leaves every field bit for bit):
+
+    * ``map_point.orientation``: the refined orientations when the cart codec refines them;
+      otherwise each segment's turn, ``atan2`` of ``q_{k+1} - q_k`` with ``q`` the refined
+      starts of two consecutive points of a sub-polyline (:func:`point_successors`); the last
+      point of a sub-polyline, whose end vertex the graph does not hold, turns with the point
+      before it (a lone point keeps its orientation);
+    * ``map_point.magnitude``: ``|q_{k+1} - q_k|_xy`` the same way; the last point's segment keeps
+      its length (its end vertex follows its start along the point's refined orientation);
+    * ``map_point.height`` (``input_dim = 3``): the segment's z change, likewise;
+    * ``map_polygon.position`` / ``orientation`` / ``height``: the pose of the polygon's anchor, its
+      first ``CENTER`` point (:func:`polygon_anchors`): the polygon moves with the anchor's
+      position and turns with its orientation (and height change).
+
+    The encoder's own relative descriptors (pt2pl, pl2pl and the pl2pl radius graph) are then
+    computed from these fields. ``data`` and its stores are not modified.
 
     Shapes:
         refined: ``(E_pt2pl, input_dim [+ 1])`` like ``relation.rows``.
     """
-    src = relation.edge_index[0]
-    pt = data["map_point"]
+    src, dst = relation.edge_index[0], relation.edge_index[1]
+    pt, pl = data["map_point"], data["map_polygon"]
     position = pt["position"]
     moved = position[src, :input_dim] + (refined[:, :input_dim] - relation.rows[:, :input_dim])
     moved = torch.cat([moved, position[src, input_dim:]], dim=-1)
+    new_position = position.index_copy(0, src, moved)
     out = copy.copy(data)
-    out["map_point"].position = position.index_copy(0, src, moved)
+    out["map_point"].position = new_position
+
+    side = pt["side"][src] if "side" in pt else None
+    successor = point_successors(src, dst, side, position.size(0))
+    first = torch.nonzero(successor >= 0).squeeze(-1)  # points whose segment ends at a point
+    second = successor[first]
+    old_seg = position[second, :input_dim] - position[first, :input_dim]
+    new_seg = new_position[second, :input_dim] - new_position[first, :input_dim]
+
+    if "magnitude" in pt:
+        magnitude = pt["magnitude"]
+        change = segment_magnitude(new_seg) - segment_magnitude(old_seg)
+        out["map_point"].magnitude = magnitude.index_copy(
+            0, first, (magnitude[first] + change.to(magnitude.dtype)).clamp_min(0.0)
+        )
+    new_height = old_height = None
+    if input_dim == 3 and "height" in pt:
+        old_height = pt["height"]
+        change = (new_seg[:, 2] - old_seg[:, 2]).to(old_height.dtype)
+        new_height = old_height.index_copy(0, first, old_height[first] + change)
+        out["map_point"].height = new_height
+
+    old_orient = pt["orientation"]
     if orientation:
-        out["map_point"].orientation = pt["orientation"].index_copy(0, src, refined[:, input_dim])
+        new_orient = old_orient.index_copy(0, src, refined[:, input_dim].to(old_orient.dtype))
+    else:
+        turn = wrap_angle(segment_orientation(new_seg) - segment_orientation(old_seg))
+        delta = torch.zeros_like(old_orient, dtype=turn.dtype).index_copy(0, first, turn)
+        last = successor[second] < 0  # the last point of a sub-polyline turns with its predecessor
+        delta = delta.index_copy(0, second[last], turn[last])
+        new_orient = _turn(old_orient, delta.to(old_orient.dtype))
+    out["map_point"].orientation = new_orient
+
+    anchor = polygon_anchors(src, dst, side, int(pl.num_nodes or 0))
+    polygon = torch.nonzero(anchor >= 0).squeeze(-1)
+    anchor = anchor[polygon]
+    pos_pl = pl["position"]
+    shift = (new_position[anchor, :input_dim] - position[anchor, :input_dim]).to(pos_pl.dtype)
+    anchored = torch.cat([pos_pl[polygon, :input_dim] + shift, pos_pl[polygon, input_dim:]], dim=-1)
+    out["map_polygon"].position = pos_pl.index_copy(0, polygon, anchored)
+    orient_pl = pl["orientation"]
+    turn = wrap_angle(new_orient[anchor] - old_orient[anchor]).to(orient_pl.dtype)
+    out["map_polygon"].orientation = orient_pl.index_copy(0, polygon, _turn(orient_pl[polygon], turn))
+    if new_height is not None and "height" in pl:
+        height_pl = pl["height"]
+        change = (new_height[anchor] - old_height[anchor]).to(height_pl.dtype)
+        out["map_polygon"].height = height_pl.index_copy(0, polygon, height_pl[polygon] + change)
     return out
 
 

@@ -10,18 +10,52 @@ cart       ``[x, y, (z,) (orientation)]``              Cartesian scales, orienta
 
 ``(d_z)`` and ``(z)`` appear for ``input_dim = 3`` (Argoverse 2 with heights); the adapter moves
 ``d_z`` behind the angles so that the rows fit :func:`~mapdiffusion.codecs.polar`.
+
+**Codec scales** (the metres a linear channel maps to 1) come, in :func:`default_diffusion`, from
+the first source that has one:
+
+=========  ==========================  =========================  =====================  ==========
+stage      keyword                     ``data=`` (:func:`fit_     ``encoder=`` (the      fallback
+                                       scales`)                   host)
+=========  ==========================  =========================  =====================  ==========
+pt2pl      ``distance_scale``,         90th percentile of |row|   ``pt2pl_radius`` when  20 m, 2 m
+           ``height_scale``            per linear channel         the host has one
+pl2pl      same                        same, on the merged edges  ``pl2pl_radius``       50 m, 2 m
+cart       ``position_scale``          same: the scene extent     none                   (30, 15, 2)
+                                       about the scene's mean
+=========  ==========================  =========================  =====================  ==========
+
+QCNet's map encoder has no pt2pl radius (a point belongs to its polygon) and no extent; the data
+give those. The fallbacks are the 60 m x 30 m ego crop's; a refiner whose scale puts most rows far
+outside it warns at its first refinement (:func:`scale_advice`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import torch
+from torch import nn
+from torch_geometric.data import HeteroData
 
 from mapdiffusion.codecs import FeatureCodec, polar
 from mapdiffusion.config import MapDiffusionConfig
 from mapdiffusion.denoisers import DenoiserConfig
 from mapdiffusion.diffusion import MapDiffusion
 
+from .qcnet_relations import (
+    PL2PL_MAX_NUM_NEIGHBORS,
+    cart_relation,
+    pl2pl_relation,
+    polar_order,
+    pt2pl_relation,
+)
+
+#: The stages, in the order they act on the map.
+STAGES = ("cart", "pt2pl", "pl2pl")
+
 _CONFIG_FIELDS = ("schedule", "t_trunc", "prediction", "loss_reduction")
+_CODEC_FIELDS = ("distance_scale", "height_scale", "position_scale", "orientation")
 _DISTANCE_SCALES = {"pt2pl": 20.0, "pl2pl": 50.0}
 
 
@@ -39,11 +73,12 @@ def stage_codec(
     Args:
         stage: ``"pt2pl"``, ``"pl2pl"`` or ``"cart"``.
         input_dim: the encoder's ``input_dim`` (2 or 3).
-        distance_scale: metres mapped to 1 for the descriptor distance (pt2pl 20 m, pl2pl 50 m
-            when None; use about ``pl2pl_radius / 3`` for pl2pl).
+        distance_scale: metres mapped to 1 for the descriptor distance (None: the fallback of
+            the module's table; :func:`default_diffusion` takes it from the host or the data).
         height_scale: metres mapped to 1 for ``d_z`` or ``z`` (``input_dim = 3`` only).
-        position_scale: cart: metres mapped to 1 per coordinate (``(30, 15[, height_scale])``
-            when None, the 60 m x 30 m crop).
+        position_scale: cart: metres mapped to 1 per coordinate (None: the fallback,
+            ``(30, 15[, height_scale])``, the 60 m x 30 m crop; :func:`fit_scales` fits the
+            scene's extent).
         orientation: cart: refine the point orientation (rad) as an angle channel too.
 
     Raises:
@@ -69,14 +104,121 @@ def stage_codec(
     )
 
 
-def default_diffusion(stage: str, input_dim: int, core: str = "transformer", **kw: object) -> MapDiffusion:
+def host_scales(encoder: nn.Module) -> dict[str, dict[str, float]]:
+    """The codec scales a host encoder fixes, per stage (keywords of :func:`stage_codec`).
+
+    pl2pl: ``distance_scale = pl2pl_radius`` (m): no radius edge is longer, and the lane topology
+    joins neighbouring polygons, so the rows lie in about ``[0, 1]``. pt2pl: ``distance_scale =
+    pt2pl_radius`` (m) when the host has one (QCNet's map encoder has not). cart: nothing.
+    """
+    out: dict[str, dict[str, float]] = {s: {} for s in STAGES}
+    for stage, attribute in (("pl2pl", "pl2pl_radius"), ("pt2pl", "pt2pl_radius")):
+        radius = getattr(encoder, attribute, None)
+        if radius is not None and float(radius) > 0:
+            out[stage]["distance_scale"] = float(radius)
+    return out
+
+
+def _round_scale(value: float) -> float:
+    """A scale (m) to two significant figures, at least 1 mm."""
+    return float(f"{max(float(value), 1e-3):.2g}")
+
+
+def _linear_quantiles(codec: FeatureCodec, rows: torch.Tensor, quantile: float) -> list[float]:
+    """The ``quantile`` of ``|value|`` per linear channel of ``rows`` (codec order), rounded.
+
+    Shapes:
+        rows: ``(E, codec.input_dim)``.
+    """
+    values = rows.detach()[:, list(codec.linear_dims)].abs().to(torch.float64)
+    if len(values) > 100_000:  # a quantile over a large map: a fixed, evenly spaced subset
+        values = values[:: len(values) // 100_000 + 1]
+    return [_round_scale(v) for v in torch.quantile(values, quantile, dim=0).tolist()]
+
+
+def fit_scales(
+    data: HeteroData,
+    encoder: nn.Module,
+    stages: Iterable[str] = STAGES,
+    *,
+    quantile: float = 0.9,
+) -> dict[str, dict[str, object]]:
+    """Codec scales fitted on a batch: per linear channel, the ``quantile`` of ``|row|``.
+
+    The rows are the online rows each stage refines, built as the wrapped ``encoder`` builds them
+    (its ``input_dim``, ``pl2pl_radius`` and neighbour cap): pt2pl and pl2pl ``[|d_xy|, d_z]``,
+    cart ``[x, y, z]`` about each scene's mean point (the scene's extent). With the default
+    quantile, 90 % of the rows' linear channels lie inside ``[-1, 1]`` of the codec's latent.
+    Fit on a representative batch (a few scenes of the training set) and pass the result, or
+    ``data=``, to :func:`default_diffusion`.
+
+    Args:
+        data: a map graph (a ``torch_geometric`` ``Batch`` of scenes).
+        encoder: the host's ``QCNetMapEncoder`` (``input_dim``, ``pl2pl_radius``).
+        stages: the stages to fit.
+        quantile: in ``(0, 1]``.
+
+    Returns:
+        ``{stage: keywords of default_diffusion}``: ``distance_scale`` (and, for
+        ``input_dim = 3``, ``height_scale``) for pt2pl and pl2pl, ``position_scale`` ``(sx, sy[,
+        sz])`` for cart, in metres to two significant figures; an empty dict for a stage without
+        rows.
+
+    Raises:
+        ValueError: an unknown stage, or ``quantile`` outside ``(0, 1]``.
+    """
+    stages = (stages,) if isinstance(stages, str) else tuple(stages)
+    unknown = [s for s in stages if s not in STAGES]
+    if unknown:
+        raise ValueError(f"stages must be names from {STAGES}, got {stages}")
+    if not 0.0 < quantile <= 1.0:
+        raise ValueError(f"quantile must lie in (0, 1], got {quantile!r}")
+    input_dim = int(encoder.input_dim)
+    out: dict[str, dict[str, object]] = {}
+    for stage in stages:
+        if stage == "pt2pl":
+            rows = pt2pl_relation(data, input_dim, 1).rows[:, polar_order(input_dim)]
+        elif stage == "pl2pl":
+            cap = int(getattr(encoder, "pl2pl_max_num_neighbors", PL2PL_MAX_NUM_NEIGHBORS))
+            relation = pl2pl_relation(data, input_dim, float(encoder.pl2pl_radius), cap)
+            rows = relation.rows[:, polar_order(input_dim)]
+        else:
+            rows = cart_relation(data, input_dim, False, 1).rows
+        if rows.size(0) == 0:
+            out[stage] = {}
+            continue
+        scales = _linear_quantiles(stage_codec(stage, input_dim, orientation=False), rows, quantile)
+        if stage == "cart":
+            out[stage] = {"position_scale": tuple(scales)}
+        else:
+            out[stage] = {"distance_scale": scales[0]}
+            if input_dim == 3:
+                out[stage]["height_scale"] = scales[1]
+    return out
+
+
+def default_diffusion(
+    stage: str,
+    input_dim: int | None = None,
+    core: str = "transformer",
+    *,
+    encoder: nn.Module | None = None,
+    data: HeteroData | None = None,
+    **kw: object,
+) -> MapDiffusion:
     """A freshly built refiner for one stage (so the wrapped encoder is unchanged until trained).
+
+    The codec's scales come from ``kw``, else the fit on ``data`` (:func:`fit_scales`), else the
+    host ``encoder`` (:func:`host_scales`), else the fallbacks (the module's table).
 
     Args:
         stage: ``"pt2pl"``, ``"pl2pl"`` or ``"cart"``.
-        input_dim: the encoder's ``input_dim`` (2 or 3).
+        input_dim: the encoder's ``input_dim`` (2 or 3); None takes ``encoder.input_dim``.
         core: ``"transformer"`` or ``"unet1d"`` (pt2pl and cart only: pl2pl rows are sets of
             single vectors, with no ordered axis to convolve along).
+        encoder: the host's ``QCNetMapEncoder``: ``input_dim`` and the scales it fixes
+            (``pl2pl_radius``).
+        data: a representative batch to fit the scales on (needs ``encoder``).
         **kw: codec options of :func:`stage_codec` (``distance_scale``, ``height_scale``,
             ``position_scale``, ``orientation``); :class:`~mapdiffusion.MapDiffusionConfig`
             fields (``t_trunc``, ``prediction``, ``loss_reduction``, ``schedule``); the rest go
@@ -86,16 +228,36 @@ def default_diffusion(stage: str, input_dim: int, core: str = "transformer", **k
         The :class:`~mapdiffusion.MapDiffusion`; pl2pl's has ``min_points = 1``.
 
     Raises:
-        ValueError: an unknown stage or core, or pl2pl with ``core="unet1d"``.
+        ValueError: an unknown stage or core, pl2pl with ``core="unet1d"``, neither
+            ``input_dim`` nor ``encoder``, an ``input_dim`` other than the encoder's, or ``data``
+            without ``encoder``.
         TypeError: an unknown keyword.
     """
     if stage == "pl2pl" and core != "transformer":
         raise ValueError(
             f"pl2pl refines unordered sets of edge descriptors (P = 1); use core='transformer', got {core!r}"
         )
-    codec_kw = {
-        k: kw.pop(k) for k in ("distance_scale", "height_scale", "position_scale", "orientation") if k in kw
-    }
+    if stage not in STAGES:
+        raise ValueError(f"stage must be 'pt2pl', 'pl2pl' or 'cart', got {stage!r}")
+    if encoder is not None:
+        if input_dim is not None and int(input_dim) != int(encoder.input_dim):
+            raise ValueError(
+                f"input_dim={input_dim} differs from the encoder's input_dim={encoder.input_dim}"
+            )
+        input_dim = int(encoder.input_dim)
+    if input_dim is None:
+        raise ValueError("default_diffusion needs input_dim or encoder= (the host's QCNetMapEncoder)")
+    if data is not None and encoder is None:
+        raise ValueError(
+            "data= fits the scales on the rows the host builds from it; pass encoder= (the host's "
+            "QCNetMapEncoder) too"
+        )
+    codec_kw: dict[str, object] = {}
+    if encoder is not None:
+        codec_kw.update(host_scales(encoder)[stage])
+    if data is not None:
+        codec_kw.update(fit_scales(data, encoder, (stage,))[stage])
+    codec_kw.update({k: kw.pop(k) for k in _CODEC_FIELDS if k in kw})
     config_kw = {k: kw.pop(k) for k in _CONFIG_FIELDS if k in kw}
     codec = stage_codec(stage, input_dim, **codec_kw)
     denoiser = DenoiserConfig(kind=core, **kw)
@@ -152,7 +314,7 @@ def scale_advice(stage: str, codec: FeatureCodec, rows: torch.Tensor, valid: tor
     The noise level ``t_trunc`` stands for, and what the docs say a setting means, both assume
     rows of about unit size in the codec's latent; a whole log map in the 60 m × 30 m crop's
     Cartesian scale is not. The advice names the stage and a scale per linear channel: the 90th
-    percentile of ``|value|``, rounded up to two significant figures.
+    percentile of ``|value|`` to two significant figures, as :func:`fit_scales` fits it.
 
     Shapes:
         rows ``(B, N, P, D)`` in the codec's channel order; valid ``(B, N, P)``.
@@ -160,18 +322,17 @@ def scale_advice(stage: str, codec: FeatureCodec, rows: torch.Tensor, valid: tor
     lin = list(codec.linear_dims)
     if not lin or not bool(valid.any()):
         return None
-    values = rows.detach()[valid][:, lin].abs().to(torch.float64)
+    flat = rows.detach()[valid]
+    values = flat[:, lin].abs().to(torch.float64)
     scale = torch.tensor(codec.scale, dtype=values.dtype, device=values.device)
     far = float(((values / scale) > SCALE_LIMIT).any(-1).to(torch.float64).mean())
     if far <= 0.5:
         return None
-    if len(values) > 100_000:  # a quantile over a large map: a fixed, evenly spaced subset
-        values = values[:: len(values) // 100_000 + 1]
-    q = torch.quantile(values, 0.9, dim=0).tolist()
-    suggested = tuple(float(f"{max(v, 1e-3):.2g}") for v in q)
+    suggested = tuple(_linear_quantiles(codec, flat, 0.9))
     return (
         f"{stage}: {far:.0%} of the rows lie more than {SCALE_LIMIT:g}x outside the codec's scale "
         f"{codec.scale}, so its noise levels mean something else than the docs say; "
         f"a scale of about {suggested} (the 90th percentile of |value| per linear channel) puts 90 % "
-        f"of them inside [-1, 1]: default_diffusion('{stage}', ..., {_SCALE_KEYWORD[stage]}=...)"
+        f"of them inside [-1, 1]: default_diffusion('{stage}', ..., {_SCALE_KEYWORD[stage]}=...), or "
+        f"default_diffusion('{stage}', encoder=encoder, data=batch) to fit it (fit_scales)"
     )

@@ -3,19 +3,32 @@
 Runs in about a minute on two CPU cores:
 
     python examples/qcnet_adapter.py            # real patches from ../shared/data when present
-    python examples/qcnet_adapter.py --synthetic
+    python examples/qcnet_adapter.py --synthetic --layout maptr
 
 Ground-truth patches (60 m x 30 m, ego frame) come from the Argoverse 2 logs of the shared data
 folder, read by :mod:`mapdiffusion.data` (one log is held out for evaluation), or from
-:mod:`mapdiffusion.synthetic` when the folder or the data package is missing. Each patch's online
-map is simulated by :func:`~mapdiffusion.evaluation.online_errors.simulate_online_map` (severity
-1); both become QCNet ``HeteroData`` graphs (:func:`~mapdiffusion.models.map_to_heterodata`) and the
-ground truth is stored beside the online map under the adapter's ``gt_`` keys. The reference
+:mod:`mapdiffusion.synthetic` when the folder or the data package is missing. A simulated online
+mapper (:func:`~mapdiffusion.evaluation.online_errors.simulate_online_map`, severity 1, with
+dropouts and false positives) predicts each patch; its output is written as a MapTR or StreamMapNet
+prediction dict (:func:`~mapdiffusion.data.layouts.to_layout`: host label ids, no centerlines, in
+shuffled order), exactly what such a mapper hands over. The bridge
+:func:`~mapdiffusion.adapters.qcnet_online.online_map_fields` builds QCNet's map fields from it and
+matches it to the patch's ground truth (in the same layout): Hungarian matching on Chamfer distance
+within each class, the matched ground truth resampled and oriented like each online element and
+stored under the adapter's ``gt_`` keys; false positives stay in the map with ``gt_valid`` False
+(and their own geometry as the diffusion target); missed elements are counted. The reference
 :class:`~mapdiffusion.models.QCNetMapEncoder` is wrapped with the ``cart``, ``pt2pl`` and ``pl2pl``
-stages and trained with a stand-in host loss (a head on ``x_pl`` regresses each online polygon's
-pose error in its own frame, a self-supervised target from the ground truth) plus the diffusion
-loss. It prints the losses, then, on held-out patches, how far each stage's refined rows moved
-toward the ground-truth rows compared with the online rows.
+stages and trained with a stand-in host loss (a head on ``x_pl`` regresses each matched polygon's
+ground-truth shape) plus the diffusion loss. It prints the matching, the losses, then, on held-out
+patches, how far each stage's refined rows moved toward the ground-truth rows compared with the
+online rows, over the rows that have a ground truth.
+
+From a mapper's output to the fields, per sample (collate with ``Batch.from_data_list``)::
+
+    from mapdiffusion.adapters.qcnet_online import online_map_fields
+
+    fields = online_map_fields(prediction, "streammapnet", ground_truth)  # dicts: vectors, labels, scores
+    data, report = fields.data, fields.report      # report: matched, false positives, missed
 
 Wrapping a host takes about ten lines::
 
@@ -46,9 +59,13 @@ import torch
 from torch import nn
 from torch_geometric.data import Batch
 
-from mapdiffusion.adapters.qcnet import default_diffusion, with_ground_truth, wrap_map_encoder
+from mapdiffusion.adapters.qcnet import default_diffusion, wrap_map_encoder
+from mapdiffusion.adapters.qcnet_online import online_map_fields
+from mapdiffusion.adapters.qcnet_relations import pl2pl_edges
+from mapdiffusion.data.layouts import Layout, to_layout
+from mapdiffusion.data.schema import ElementClass
 from mapdiffusion.evaluation.online_errors import OnlineErrorConfig, simulate_online_map
-from mapdiffusion.models import QCNetMapEncoder, map_to_heterodata
+from mapdiffusion.models import QCNetMapEncoder
 from mapdiffusion.synthetic import synthetic_batch
 
 STAGES = ("cart", "pt2pl", "pl2pl")
@@ -60,6 +77,8 @@ CHANNELS = {
 ANGLES = {"cart": (2,), "pt2pl": (1, 2), "pl2pl": (1, 2)}
 NUM_POINTS = 10
 RADIUS = 30.0  # m, pl2pl proximity radius inside the 60 m x 30 m crop
+MAPPER = OnlineErrorConfig(false_positive_rate=0.5)  # default errors, dropouts, ~0.5 ghosts a patch
+MAX_MATCH = 2.0  # m, Chamfer distance beyond which an online element is a false positive
 
 
 def real_patches(root: Path) -> tuple[list, list, str]:
@@ -88,20 +107,51 @@ def synthetic_patches() -> tuple[list, list, str]:
     return cut(80, 0), cut(24, 1), "synthetic roads (mapdiffusion.synthetic)"
 
 
-def graphs(patches: list, draws: int, seed: int) -> list:
-    """One HeteroData per (patch, simulated online map), the ground truth under the gt_ keys."""
+def mapper_output(points, classes, layout: Layout, rng) -> dict:
+    """A simulated online mapper's prediction dict for one patch, in ``layout``'s ids."""
+    online, mask, info = simulate_online_map(points, None, MAPPER, rng=rng)
+    source = info.source_index  # ground-truth element of every slot (ghosts: the copied one)
+    slot_classes = np.where(source >= 0, classes[np.maximum(source, 0)], int(ElementClass.DIVIDER))
+    pred = to_layout(online, slot_classes, layout, mask=mask, centerlines="drop")
+    order = rng.permutation(len(pred.labels))  # a mapper's queries come in no particular order
+    return {"vectors": pred.vectors[order], "labels": pred.labels[order]}
+
+
+def graphs(patches: list, draws: int, seed: int, layout: Layout) -> tuple[list, dict]:
+    """One HeteroData per (patch, simulated online map) through the bridge, and the match counts."""
     out = []
+    counts = {"matched": 0, "false_positives": 0, "missed": 0, "centerlines left out": 0}
+    per_class: dict[str, list[int]] = {}
     rng = np.random.default_rng(seed)
     for points, classes in patches:
+        gt = to_layout(points, classes, layout, centerlines="drop")
+        counts["centerlines left out"] += draws * gt.num_dropped_centerlines
         for _ in range(draws):
-            online, mask, _ = simulate_online_map(points, None, OnlineErrorConfig(), rng=rng)
-            keep = mask[: len(points)]
-            if keep.sum() == 0:
-                continue
-            cls = [int(c) for c in classes[keep]]
-            data = map_to_heterodata(list(online[: len(points)][keep]), cls)
-            out.append(with_ground_truth(data, map_to_heterodata(list(points[keep]), cls)))
-    return out
+            fields = online_map_fields(
+                mapper_output(points, classes, layout, rng), layout, gt.as_dict(), max_distance=MAX_MATCH
+            )
+            report = fields.report
+            counts["matched"] += report.num_matched
+            counts["false_positives"] += report.num_false_positives
+            counts["missed"] += report.num_missed
+            for name, c in report.per_class().items():
+                row = per_class.setdefault(name, [0, 0, 0])
+                row[0] += c["matched"]
+                row[1] += c["false_positives"]
+                row[2] += c["missed"]
+            if fields.data["map_polygon"].num_nodes:
+                out.append(fields.data)
+    return out, {**counts, "per_class": per_class}
+
+
+def print_matching(name: str, counts: dict) -> None:
+    print(
+        f"  {name}: {counts['matched']} online elements matched, {counts['false_positives']} false "
+        f"positives (kept, gt_valid False), {counts['missed']} ground-truth elements missed, "
+        f"{counts['centerlines left out']} ground-truth centerlines left out (no layout id)"
+    )
+    for cls, (m, fp, miss) in sorted(counts["per_class"].items()):
+        print(f"    {cls:13s} matched {m:5d}   false positives {fp:4d}   missed {miss:4d}")
 
 
 def gt_shape(data) -> torch.Tensor:
@@ -122,7 +172,10 @@ def gt_shape(data) -> torch.Tensor:
 
 
 def host_loss(encoder, head, data) -> torch.Tensor:
-    return (head(encoder(data)["x_pl"][:, -1]) - gt_shape(data)).square().mean()
+    """Over the polygons with a ground truth (false positives have none)."""
+    valid = data["map_polygon"].gt_valid
+    error = (head(encoder(data)["x_pl"][:, -1]) - gt_shape(data)).square().mean(-1)
+    return (error * valid).sum() / valid.sum().clamp(min=1)
 
 
 def build(seed: int):
@@ -176,6 +229,17 @@ def wrapped_error(x: torch.Tensor, angles: tuple[int, ...]) -> torch.Tensor:
     return x.abs()
 
 
+def rows_with_ground_truth(handle, test: Batch, stage: str) -> torch.Tensor:
+    """Which of a stage's rows have a ground truth: pt2pl and cart rows are the pt2pl edges (one per
+    point), pl2pl rows QCNet's merged polygon edges; a row with a false positive has none."""
+    if stage == "pl2pl":
+        pos = test["map_polygon"].position
+        edges = pl2pl_edges(test, pos, RADIUS, handle.encoder.pl2pl_max_num_neighbors)
+        valid = test["map_polygon"].gt_valid
+        return valid[edges[0]] & valid[edges[1]]
+    return test["map_point"].gt_valid[test["map_point", "to", "map_polygon"].edge_index[0]]
+
+
 @torch.no_grad()
 def evaluate(handle, test: Batch) -> None:
     print(
@@ -183,8 +247,9 @@ def evaluate(handle, test: Batch) -> None:
     )
     for stage in handle.stages:
         rows = handle.stage_rows(test, stage)
-        e_on = wrapped_error(rows.online - rows.target, ANGLES[stage])
-        e_re = wrapped_error(rows.refined - rows.target, ANGLES[stage])
+        keep = rows_with_ground_truth(handle, test, stage)
+        e_on = wrapped_error(rows.online - rows.target, ANGLES[stage])[keep]
+        e_re = wrapped_error(rows.refined - rows.target, ANGLES[stage])[keep]
         for c, name in enumerate(CHANNELS[stage]):
             on, re = float(e_on[:, c].mean()), float(e_re[:, c].mean())
             closer = float((e_re[:, c] < e_on[:, c]).float().mean())
@@ -195,9 +260,12 @@ def evaluate(handle, test: Batch) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=150, help="optimiser steps")
+    parser.add_argument("--steps", type=int, default=300, help="optimiser steps")
     parser.add_argument("--batch-size", type=int, default=4, help="scenes per step")
     parser.add_argument("--synthetic", action="store_true", help="skip the real data")
+    parser.add_argument(
+        "--layout", choices=[x.value for x in Layout], default="streammapnet", help="the mapper's layout"
+    )
     parser.add_argument(
         "--host-gradient",
         type=float,
@@ -216,13 +284,17 @@ def main() -> None:
     except (ImportError, OSError, ValueError, KeyError) as err:
         print(f"real data unavailable ({err}); using synthetic roads")
         train_patches, test_patches, source = synthetic_patches()
-    train_set = graphs(train_patches, draws=3, seed=args.seed)
-    test_set = graphs(test_patches, draws=1, seed=args.seed + 1)
+    layout = Layout(args.layout)
+    train_set, train_counts = graphs(train_patches, draws=3, seed=args.seed, layout=layout)
+    test_set, test_counts = graphs(test_patches, draws=1, seed=args.seed + 1, layout=layout)
     test = Batch.from_data_list(test_set)
     print(
-        f"maps: {source}\n  {len(train_set)} training graphs, {len(test_set)} held-out graphs "
+        f"maps: {source}\nonline maps: simulated {layout.value} predictions, matched within {MAX_MATCH} m\n"
+        f"  {len(train_set)} training graphs, {len(test_set)} held-out graphs "
         f"({test['map_polygon'].num_nodes} polygons, {test['map_point'].num_nodes} points)"
     )
+    print_matching("training", train_counts)
+    print_matching("held out", test_counts)
 
     print(f"\nhost alone ({args.steps} steps, no adapter)")
     base_encoder, base_head, _ = train(train_set, args.steps, args.batch_size, args.seed, ())
@@ -245,7 +317,7 @@ def main() -> None:
     )
     evaluate(handle, test)
     handle.remove()
-    print(f"\ntotal time {time.time() - start:.0f} s\n\nWrapping a host:\n")
+    print(f"\ntotal time {time.time() - start:.0f} s\n\nFrom a mapper's output to a wrapped host:\n")
     print(__doc__[__doc__.index("    from mapdiffusion.adapters") :].rstrip())
 
 

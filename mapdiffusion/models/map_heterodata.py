@@ -1,7 +1,8 @@
 """Convert plain map-element polylines into QCNet's ``HeteroData`` map graph.
 
 Each element becomes one ``map_polygon``; each of its segments becomes one ``map_point`` placed at
-the segment's start, as upstream QCNet's ``ArgoverseV2Dataset.get_map_features`` builds lanes.
+the segment's start, as upstream QCNet's ``ArgoverseV2Dataset.get_map_features`` builds lanes (the
+fields are those of :mod:`mapdiffusion.models.qcnet_fields`, the element being its own centerline).
 Element classes (mapdiffusion's ``ElementClass``: divider, boundary, pedestrian crossing,
 centerline) are taken as ints, names or Enum members, so this module does not import the data
 package.
@@ -17,17 +18,18 @@ import numpy as np
 import torch
 from torch_geometric.data import HeteroData
 
-from mapdiffusion.models.qcnet_vocab import (
+from mapdiffusion.models.qcnet_fields import (
+    PL2PL,
+    PT2PL,
     ElementType,
     PointSide,
     PointType,
     PolygonIsIntersection,
     PolygonToPolygonType,
     PolygonType,
+    segment_magnitude,
+    segment_orientation,
 )
-
-PT2PL = ("map_point", "to", "map_polygon")
-PL2PL = ("map_polygon", "to", "map_polygon")
 
 #: class-id order of mapdiffusion's ``ElementClass``.
 DEFAULT_CLASS_NAMES: tuple[str, ...] = ("DIVIDER", "BOUNDARY", "PED_CROSSING", "CENTERLINE")
@@ -201,7 +203,7 @@ def map_to_heterodata(
     pl = data["map_polygon"]
     pl.num_nodes = num
     pl.position = cat([a[:1] for a in arrays])
-    pl.orientation = torch.atan2(first[:, 1], first[:, 0])
+    pl.orientation = segment_orientation(first)
     if dim == 3:
         pl.height = first[:, 2]
     pl.type = codes_of("polygon_type")
@@ -210,8 +212,8 @@ def map_to_heterodata(
     pt = data["map_point"]
     pt.num_nodes = int(counts.sum())
     pt.position = cat([a[:-1] for a in arrays])
-    pt.orientation = torch.atan2(seg[:, 1], seg[:, 0])
-    pt.magnitude = torch.norm(seg[:, :2], p=2, dim=-1)
+    pt.orientation = segment_orientation(seg)
+    pt.magnitude = segment_magnitude(seg)
     if dim == 3:
         pt.height = seg[:, 2]
     pt.type = codes_of("point_type").repeat_interleave(counts)

@@ -6,7 +6,9 @@ hook the upstream module unchanged: identical attribute names (``x_pt_emb``, ``x
 ``r_pt2pl_emb``, ``r_pl2pl_emb``, ``type_pt_emb``, ``side_pt_emb``, ``type_pl_emb``,
 ``int_pl_emb``, ``type_pl2pl_emb``, ``pt2pl_layers``, ``pl2pl_layers``), identical parameter shapes
 for ``dataset="argoverse_v2"`` (state dicts load both ways), and submodules called in the same
-order with the same (keyword or positional) arguments.
+order with the same (keyword or positional) arguments. The fields it reads and the relative
+descriptor it computes are defined in :mod:`mapdiffusion.models.qcnet_fields` (``relative_descriptors``
+stays importable from here).
 """
 
 from __future__ import annotations
@@ -17,61 +19,18 @@ from torch import nn
 from torch_geometric.data import Batch, HeteroData
 
 from mapdiffusion.graph import merge_edges, radius_graph
-from mapdiffusion.models.angles import angle_between_2d_vectors, wrap_angle
 from mapdiffusion.models.attention_layer import AttentionLayer
 from mapdiffusion.models.fourier_embedding import FourierEmbedding
-from mapdiffusion.models.qcnet_vocab import PolygonToPolygonType, dataset_vocabulary
+from mapdiffusion.models.qcnet_fields import (
+    PL2PL,
+    PT2PL,
+    PolygonToPolygonType,
+    dataset_vocabulary,
+    relative_descriptors,
+)
 from mapdiffusion.models.weight_init import weight_init
 
-PT2PL = ("map_point", "to", "map_polygon")
-PL2PL = ("map_polygon", "to", "map_polygon")
-
-
-def relative_descriptors(
-    pos_src: torch.Tensor,
-    orient_src: torch.Tensor,
-    pos_dst: torch.Tensor,
-    orient_dst: torch.Tensor,
-    edge_index: torch.Tensor,
-) -> torch.Tensor:
-    """QCNet's relative descriptor of every edge ``src -> dst``, in the target's frame.
-
-    With ``d = pos_src[j] - pos_dst[i]`` and the target heading ``theta_i``:
-    ``[|d_xy| (m), angle from (cos theta_i, sin theta_i) to d_xy (rad), wrap(theta_j - theta_i)
-    (rad)]``, with ``d_z`` (m) inserted before the last entry when positions are 3-D.
-
-    Args:
-        pos_src: source positions (m).
-        orient_src: source headings (rad).
-        pos_dst: target positions (m).
-        orient_dst: target headings (rad).
-        edge_index: edges, row 0 indexing sources and row 1 targets.
-
-    Shapes:
-        pos_src: ``(N_src, C)`` with ``C`` 2 or 3; orient_src: ``(N_src,)``;
-        pos_dst: ``(N_dst, C)``; orient_dst: ``(N_dst,)``; edge_index: ``(2, E)``.
-        Returns ``(E, C + 1)``.
-
-    Raises:
-        ValueError: ``C`` is not 2 or 3, or the two position sets differ in ``C``.
-    """
-    if pos_src.dim() != 2 or pos_src.size(1) not in (2, 3) or pos_dst.shape[1:] != pos_src.shape[1:]:
-        raise ValueError(
-            "pos_src and pos_dst must have shapes (N_src, C) and (N_dst, C) with C in (2, 3), "
-            f"got {tuple(pos_src.shape)} and {tuple(pos_dst.shape)}"
-        )
-    src, dst = edge_index[0], edge_index[1]
-    rel_pos = pos_src[src] - pos_dst[dst]
-    rel_orient = wrap_angle(orient_src[src] - orient_dst[dst])
-    heading = torch.stack([orient_dst.cos(), orient_dst.sin()], dim=-1)[dst]
-    parts = [
-        torch.norm(rel_pos[:, :2], p=2, dim=-1),
-        angle_between_2d_vectors(ctr_vector=heading, nbr_vector=rel_pos[:, :2]),
-    ]
-    if pos_src.size(1) == 3:
-        parts.append(rel_pos[:, -1])
-    parts.append(rel_orient)
-    return torch.stack(parts, dim=-1)
+__all__ = ["PL2PL", "PT2PL", "QCNetMapEncoder", "relative_descriptors"]
 
 
 class QCNetMapEncoder(nn.Module):

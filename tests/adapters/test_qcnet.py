@@ -8,6 +8,8 @@ jitter, so the two correspond point for point.
 from __future__ import annotations
 
 import copy
+import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -19,6 +21,7 @@ from mapdiffusion.adapters.qcnet import (
     STAGES,
     QCNetMapDiffusion,
     default_diffusion,
+    fit_scales,
     with_ground_truth,
     wrap_map_encoder,
 )
@@ -28,6 +31,13 @@ from mapdiffusion.codecs import cartesian, polar
 from mapdiffusion.config import MapDiffusionConfig
 from mapdiffusion.diffusion import MapDiffusion
 from mapdiffusion.models.map_heterodata import map_to_heterodata
+from mapdiffusion.models.qcnet_fields import (
+    PointSide,
+    PointType,
+    PolygonIsIntersection,
+    PolygonType,
+    wrap_angle,
+)
 from mapdiffusion.models.qcnet_map_encoder import QCNetMapEncoder
 from mapdiffusion.synthetic import synthetic_scene
 
@@ -443,3 +453,313 @@ def test_scale_advice_suggests_the_90th_percentile():
     advice = scale_advice("cart", stage_codec("cart", 2), rows, valid)
     assert "(910.0, 5.0)" in advice and "(30.0, 15.0)" in advice
     assert scale_advice("cart", stage_codec("cart", 2, position_scale=(1000.0, 10.0)), rows, valid) is None
+
+
+# ---------------------------------------------------------------------- cart: one consistent map
+class MovingRefiner(MapDiffusion):
+    """A stand-in for a trained cart refiner: ``move`` rewrites polygon ``polygon``'s rows of scene 0."""
+
+    def __init__(self, config, polygon, move):
+        super().__init__(config)
+        self.polygon, self.move = polygon, move
+
+    def refine(self, online, element_mask=None, point_mask=None, **kw):
+        out = online.clone()
+        valid = point_mask[0, self.polygon]
+        out[0, self.polygon, valid] = self.move(online[0, self.polygon, valid])
+        return SimpleNamespace(refined=out)
+
+
+def rigid(angle, shift):
+    """Rotate rows ``[x, y, (z,) (orientation)]`` by ``angle`` (rad) about their first point, then shift."""
+
+    def move(rows):
+        c, s = math.cos(angle), math.sin(angle)
+        rotation = torch.tensor([[c, -s], [s, c]], dtype=rows.dtype)
+        out = rows.clone()
+        pivot = rows[:1, :2]
+        out[:, :2] = (rows[:, :2] - pivot) @ rotation.T + pivot + torch.tensor(shift[:2], dtype=rows.dtype)
+        dim = len(shift)
+        if dim == 3:
+            out[:, 2] = rows[:, 2] + shift[2]
+        if rows.size(1) > dim:
+            out[:, dim] = rows[:, dim] + angle
+        return out
+
+    return move
+
+
+def encoder_inputs(encoder, data):
+    """What the encoder reads: the map it is called with and its embeddings' continuous inputs."""
+    seen = {}
+    hooks = [
+        encoder.register_forward_pre_hook(lambda m, a, kw: seen.__setitem__("data", a[0]), with_kwargs=True)
+    ]
+    for name in ("x_pt_emb", "x_pl_emb", "r_pt2pl_emb", "r_pl2pl_emb"):
+        hooks.append(
+            getattr(encoder, name).register_forward_pre_hook(
+                lambda m, a, kw, name=name: seen.__setitem__(name, kw["continuous_inputs"]), with_kwargs=True
+            )
+        )
+    with torch.no_grad():
+        encoder(data)
+    for hook in hooks:
+        hook.remove()
+    return seen
+
+
+def assert_same_map(got, expected):
+    """The two maps and the encoder's inputs agree (angles up to 2 pi)."""
+    for name in ("x_pt_emb", "x_pl_emb"):
+        if expected[name] is None:
+            assert got[name] is None
+        else:
+            torch.testing.assert_close(got[name], expected[name], atol=1e-5, rtol=1e-5)
+    for name in ("r_pt2pl_emb", "r_pl2pl_emb"):
+        a, b = got[name], expected[name]
+        assert a.shape == b.shape, name
+        angles = [1, a.size(1) - 1]
+        linear = [c for c in range(a.size(1)) if c not in angles]
+        torch.testing.assert_close(a[:, linear], b[:, linear], atol=1e-5, rtol=1e-5)
+        assert wrap_angle(a[:, angles] - b[:, angles]).abs().max() < 1e-5, name
+    for node in ("map_point", "map_polygon"):
+        a, b = got["data"][node], expected["data"][node]
+        torch.testing.assert_close(a.position, b.position, atol=1e-5, rtol=1e-5)
+        assert wrap_angle(a.orientation - b.orientation).abs().max() < 1e-5, node
+        for key in ("magnitude", "height"):
+            if key in b:
+                torch.testing.assert_close(a[key], b[key], atol=1e-5, rtol=1e-5)
+
+
+def road(seed, dim):
+    rng = np.random.default_rng(seed)
+    polylines, classes = synthetic_scene(rng, num_points=5)
+    if dim == 3:
+        polylines = [np.c_[p, 0.05 * p[:, 0] + np.sin(p[:, 1] / 5)] for p in polylines]
+    n = len(polylines)
+    topology = dict(successors=[(i, i + 1) for i in range(0, n - 1, 3)], left_neighbors=[(1, 0)])
+    return polylines, classes, topology
+
+
+@pytest.mark.parametrize("orientation", [True, False], ids=["orientation", "positions-only"])
+@pytest.mark.parametrize("input_dim", [2, 3])
+def test_cart_moves_a_polygon_rigidly_and_the_encoder_sees_qcnets_fields_of_the_moved_map(
+    input_dim, orientation
+):
+    """A polygon's rigid offset reaches every field QCNet derives from its points, and so the
+    encoder's inputs: magnitudes (and heights), polygon poses, pt2pl, pl2pl and the radius graph."""
+    polylines, classes, topology = road(1, input_dim)
+    polygon, angle, shift = 2, 0.3, (1.5, -0.7, 0.2)[:input_dim]
+    moved = [p.copy() for p in polylines]
+    moved[polygon] = rigid(angle, shift)(torch.tensor(moved[polygon])).numpy()
+    online = map_to_heterodata(polylines, classes, **topology)
+    expected_map = map_to_heterodata(moved, classes, **topology)
+
+    encoder = make_encoder(input_dim=input_dim)
+    config = default_diffusion("cart", input_dim, orientation=orientation, **REFINER).config
+    handle = wrap_map_encoder(encoder, MovingRefiner(config, polygon, rigid(angle, shift)), stages=["cart"])
+    got = encoder_inputs(encoder, online)
+    handle.remove()
+    expected = encoder_inputs(encoder, expected_map)
+    assert_same_map(got, expected)
+    # the polygon did move, and its pose with it (cart used to leave the pose where it was)
+    shifted = got["data"]["map_polygon"].position[polygon] - online["map_polygon"].position[polygon]
+    torch.testing.assert_close(shifted, torch.tensor(shift, dtype=torch.float32))
+    turned = got["data"]["map_polygon"].orientation - online["map_polygon"].orientation
+    torch.testing.assert_close(turned[polygon], torch.tensor(angle))
+    assert torch.equal(turned[:polygon], torch.zeros(polygon))
+
+
+def upstream_lanes(lanes, dim):
+    """A map graph built by hand as upstream's ``get_map_features`` builds lanes.
+
+    ``lanes`` holds ``(left, right, center)`` vertex arrays per lane; its points are the segment
+    starts of the left boundary, the right boundary and the centerline, in that order, and the
+    polygon's pose is the centerline's first vertex and segment.
+    """
+    data = {k: [] for k in ("position", "orientation", "magnitude", "height", "side", "polygon")}
+    poses = {k: [] for k in ("position", "orientation", "height")}
+    for n, lines in enumerate(lanes):
+        for side, line in zip((PointSide.LEFT, PointSide.RIGHT, PointSide.CENTER), lines):
+            v = line[1:] - line[:-1]
+            data["position"].append(line[:-1])
+            data["orientation"].append(np.arctan2(v[:, 1], v[:, 0]))
+            data["magnitude"].append(np.hypot(v[:, 0], v[:, 1]))
+            data["height"].append(v[:, 2] if dim == 3 else np.zeros(len(v)))
+            data["side"].append(np.full(len(v), int(side)))
+            data["polygon"].append(np.full(len(v), n))
+        center = lines[2]
+        poses["position"].append(center[0])
+        poses["orientation"].append(math.atan2(*(center[1] - center[0])[1::-1]))
+        poses["height"].append(center[1, -1] - center[0, -1])
+    cat = {k: torch.tensor(np.concatenate(v)) for k, v in data.items()}
+    graph = map_to_heterodata([np.zeros((2, dim))] * len(lanes), ["centerline"] * len(lanes))
+    pt, pl = graph["map_point"], graph["map_polygon"]
+    pt.num_nodes = len(cat["side"])
+    for key in ("position", "orientation", "magnitude") + (("height",) if dim == 3 else ()):
+        pt[key] = cat[key].float()
+    pt.type = torch.full((pt.num_nodes,), int(PointType.SOLID_WHITE), dtype=torch.uint8)
+    pt.side = cat["side"].to(torch.uint8)
+    pl.position = torch.tensor(np.array(poses["position"])).float()
+    pl.orientation = torch.tensor(poses["orientation"]).float()
+    if dim == 3:
+        pl.height = torch.tensor(poses["height"]).float()
+    pl.type = torch.full((len(lanes),), int(PolygonType.VEHICLE), dtype=torch.uint8)
+    pl.is_intersection = torch.full((len(lanes),), int(PolygonIsIntersection.FALSE), dtype=torch.uint8)
+    graph["map_point", "to", "map_polygon"].edge_index = torch.stack(
+        [torch.arange(pt.num_nodes), cat["polygon"]]
+    )
+    return graph
+
+
+@pytest.mark.parametrize("input_dim", [2, 3])
+def test_cart_recomputes_an_upstream_lane_by_qcnets_definitions(input_dim):
+    """Left boundary, right boundary and centerline are separate sub-polylines of one polygon:
+    moving their points (the anchor too) gives the fields upstream would build from the moved lane."""
+    rng = np.random.default_rng(0)
+
+    def line(k, y):
+        x = np.linspace(0.0, 12.0, k)
+        return np.c_[x, y + 0.3 * np.sin(x / 3), 0.1 * x][:, :input_dim] + rng.normal(
+            scale=0.05, size=(k, input_dim)
+        )
+
+    lanes = [(line(4, 1.75), line(3, -1.75), line(5, 0.0)), (line(4, 5.25), line(4, 1.75), line(5, 3.5))]
+    # lane 0's points: left 0-2, right 3-4, centre 5-8 (the anchor is 5)
+    offset = torch.zeros(9, input_dim)
+    offset[0] = torch.tensor([0.3, -0.4, 0.2][:input_dim])  # the left boundary's first point
+    offset[5] = torch.tensor([-0.5, 0.6, 0.3][:input_dim])  # the anchor
+    offset[6] = torch.tensor([0.2, 0.5, -0.1][:input_dim])  # the next centre point
+    moved = [tuple(v.copy() for v in lane) for lane in lanes]
+    moved[0][0][0] += offset[0].numpy()
+    moved[0][2][:2] += offset[5:7].numpy()
+
+    encoder = make_encoder(input_dim=input_dim)
+    config = default_diffusion("cart", input_dim, orientation=False, **REFINER).config
+    refiner = MovingRefiner(config, 0, lambda rows: rows + offset.to(rows.dtype))
+    handle = wrap_map_encoder(encoder, refiner, stages=["cart"])
+    got = encoder_inputs(encoder, upstream_lanes(lanes, input_dim))
+    handle.remove()
+    assert_same_map(got, encoder_inputs(encoder, upstream_lanes(moved, input_dim)))
+
+
+@pytest.mark.parametrize("orientation", [True, False])
+def test_cart_with_an_unchanged_row_leaves_every_derived_field_bit_for_bit(orientation):
+    encoder = make_encoder(input_dim=3)
+    data, _ = make_batch(3)
+    config = default_diffusion("cart", 3, orientation=orientation, **REFINER).config
+    handle = wrap_map_encoder(encoder, MovingRefiner(config, 0, lambda rows: rows), stages=["cart"])
+    got = encoder_inputs(encoder, data)["data"]
+    handle.remove()
+    for node in ("map_point", "map_polygon"):
+        for key in ("position", "orientation", "magnitude", "height"):
+            if key in data[node]:
+                assert torch.equal(got[node][key], data[node][key]), (node, key)
+
+
+def test_the_host_loss_reaches_the_cart_refiner_through_the_derived_fields_alone():
+    """Magnitudes and polygon poses carry the refinement's gradient, not only point positions."""
+    encoder = make_encoder()
+    data = make_scene(1)
+    handle = wrap_map_encoder(encoder, refiners(["cart"], 2), stages=["cart"])
+    seen = {}
+    encoder.x_pt_emb.register_forward_pre_hook(
+        lambda m, a, kw: seen.__setitem__("x_pt", kw["continuous_inputs"]), with_kwargs=True
+    )
+    encoder.register_forward_pre_hook(lambda m, a, kw: seen.__setitem__("data", a[0]), with_kwargs=True)
+    encoder(data)
+    for value in (
+        seen["x_pt"],
+        seen["data"]["map_polygon"].position,
+        seen["data"]["map_polygon"].orientation,
+    ):
+        handle.zero_grad()
+        value.sum().backward(retain_graph=True)
+        grad = handle.diffusion["cart"].denoiser.out.weight.grad
+        assert grad is not None and torch.isfinite(grad).all() and grad.abs().sum() > 0
+
+
+# ---------------------------------------------------------------------- codec scales from the host, the data
+def test_default_scales_come_from_the_host_then_the_data_then_the_keyword():
+    encoder = make_encoder(input_dim=3)
+    assert default_diffusion("pl2pl", encoder=encoder).codec.scale == (encoder.pl2pl_radius, 2.0)
+    assert default_diffusion("pt2pl", encoder=encoder).codec.scale == (20.0, 2.0)  # QCNet has no pt2pl radius
+    encoder.pt2pl_radius = 8.0  # a host that has one
+    assert default_diffusion("pt2pl", encoder=encoder).codec.scale == (8.0, 2.0)
+    data, _ = make_batch(3)
+    fitted = fit_scales(data, encoder)
+    for stage in STAGES:
+        model = default_diffusion(stage, encoder=encoder, data=data, **REFINER)
+        assert model.codec.scale == tuple(np.ravel(list(fitted[stage].values())).tolist()), stage
+    assert default_diffusion("pl2pl", encoder=encoder, data=data, distance_scale=7.0).codec.scale[0] == 7.0
+    assert default_diffusion("cart", 3).codec.scale == (30.0, 15.0, 2.0)  # no host, no data: the fallback
+
+
+def test_fit_scales_is_the_90th_percentile_of_each_linear_channel():
+    # one polyline along x, points at 0, 1, ..., 10 m (mean 5): |x - 5| = 5, 4, ..., 0, ..., 5
+    line = np.c_[np.arange(12.0), np.zeros(12)]
+    data = map_to_heterodata([line], ["divider"])
+    encoder = make_encoder()
+    scales = fit_scales(data, encoder)
+    dx = np.abs(np.arange(11.0) - 5.0)
+    assert scales["cart"] == {"position_scale": (float(f"{np.quantile(dx, 0.9):.2g}"), 0.001)}
+    assert scales["pt2pl"] == {"distance_scale": float(f"{np.quantile(np.arange(11.0), 0.9):.2g}")}
+    assert scales["pl2pl"] == {}  # a single polygon has no pl2pl edge
+    # 3-D: d_z of the points to their anchor, z about the scene's mean
+    data = map_to_heterodata([np.c_[line, 0.5 * np.arange(12.0)]], ["divider"])
+    scales = fit_scales(data, make_encoder(input_dim=3), ["pt2pl", "cart"])
+    dz = float(f"{np.quantile(0.5 * np.arange(11.0), 0.9):.2g}")
+    assert scales["pt2pl"]["height_scale"] == dz
+    assert scales["cart"]["position_scale"][2] == float(f"{np.quantile(0.5 * dx, 0.9):.2g}")
+
+
+def test_fitted_scales_put_the_rows_inside_the_codec_and_do_not_warn():
+    import warnings
+
+    encoder = make_encoder()
+    data, _ = make_batch()
+    fitted = fit_scales(data, encoder)
+    for stage in STAGES:
+        handle = wrap_map_encoder(encoder, stages=[stage], data=data)
+        rows = handle._codec_order(stage, handle._relation(stage, data, gt=False).rows)
+        lin = list(handle.diffusion[stage].codec.linear_dims)
+        inside = (rows[:, lin].abs() <= torch.tensor(handle.diffusion[stage].codec.scale)).float().mean(0)
+        assert ((inside > 0.8) & (inside < 0.97)).all(), (stage, inside, fitted[stage])
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            encoder(data)
+        handle.remove()
+
+
+def test_wrap_map_encoder_builds_fresh_refiners_from_the_host_and_the_data():
+    encoder = make_encoder()
+    data, _ = make_batch()
+    reference = encoder(data)
+    handle = wrap_map_encoder(encoder, stages=STAGES, data=data)
+    assert outputs_equal(encoder(data), reference)  # fresh: the encoder is unchanged
+    fitted = fit_scales(data, encoder)
+    assert handle.diffusion["pl2pl"].codec.scale == (fitted["pl2pl"]["distance_scale"],)
+    assert handle.diffusion["cart"].codec.scale == fitted["cart"]["position_scale"]
+    handle.remove()
+    handle = wrap_map_encoder(encoder, stages=["pl2pl"])  # no data: the host's radius
+    assert handle.diffusion["pl2pl"].codec.scale == (encoder.pl2pl_radius,)
+    handle.remove()
+
+
+def test_scale_arguments_are_checked():
+    encoder = make_encoder()
+    data = make_scene(1)
+    with pytest.raises(ValueError, match="pass encoder="):
+        default_diffusion("cart", 2, data=data)
+    with pytest.raises(ValueError, match="differs from the encoder's input_dim=2"):
+        default_diffusion("cart", 3, encoder=encoder)
+    with pytest.raises(ValueError, match="needs input_dim or encoder="):
+        default_diffusion("cart")
+    with pytest.raises(ValueError, match="data fits the scales of the default refiners"):
+        wrap_map_encoder(encoder, refiners(["pt2pl"], 2), stages=["pt2pl"], data=data)
+    with pytest.raises(ValueError, match=r"quantile must lie in \(0, 1\]"):
+        fit_scales(data, encoder, quantile=0.0)
+    with pytest.raises(ValueError, match="stages must be names from"):
+        fit_scales(data, encoder, ["bogus"])
+    with pytest.raises(TypeError, match="QCNetMapEncoder-like"):
+        wrap_map_encoder(torch.nn.Linear(2, 2), stages=["pt2pl"])
