@@ -214,6 +214,22 @@ def test_a_ground_truth_with_nothing_to_match(which):
     np.testing.assert_array_equal(fields.target, fields.points)  # their own geometry
 
 
+def _tiny_encoder() -> QCNetMapEncoder:
+    torch.manual_seed(0)
+    return QCNetMapEncoder(
+        "argoverse_v2",
+        input_dim=2,
+        hidden_dim=16,
+        num_historical_steps=1,
+        pl2pl_radius=20.0,
+        num_freq_bands=4,
+        num_layers=1,
+        num_heads=2,
+        head_dim=8,
+        dropout=0.0,
+    )
+
+
 def test_fields_batch_and_train_the_adapter():
     """The fields collate, run through a wrapped encoder and give a finite diffusion loss."""
     online, classes, _ = online_scene()
@@ -226,20 +242,7 @@ def test_fields_batch_and_train_the_adapter():
     ]
     batch = Batch.from_data_list(graphs)
     assert batch["map_point"].gt_valid.shape == (40,)
-    torch.manual_seed(0)
-    encoder = QCNetMapEncoder(
-        "argoverse_v2",
-        input_dim=2,
-        hidden_dim=16,
-        num_historical_steps=1,
-        pl2pl_radius=20.0,
-        num_freq_bands=4,
-        num_layers=1,
-        num_heads=2,
-        head_dim=8,
-        dropout=0.0,
-    )
-    stages = ("cart", "pt2pl", "pl2pl")
+    encoder, stages = _tiny_encoder(), ("cart", "pt2pl", "pl2pl")
     small = dict(hidden_dim=16, depth=1, num_heads=2)
     handle = wrap_map_encoder(encoder, {s: default_diffusion(s, 2, **small) for s in stages}, stages=stages)
     out = encoder(batch)
@@ -327,20 +330,7 @@ def test_diffusion_loss_leaves_out_rows_without_ground_truth():
     data = online_map_fields(
         as_layout(online, classes, "maptr"), "maptr", as_layout(gt_points, gt_classes, "maptr")
     ).data
-    torch.manual_seed(0)
-    encoder = QCNetMapEncoder(
-        "argoverse_v2",
-        input_dim=2,
-        hidden_dim=16,
-        num_historical_steps=1,
-        pl2pl_radius=20.0,
-        num_freq_bands=4,
-        num_layers=1,
-        num_heads=2,
-        head_dim=8,
-        dropout=0.0,
-    )
-    stages = ("cart", "pt2pl", "pl2pl")
+    encoder, stages = _tiny_encoder(), ("cart", "pt2pl", "pl2pl")
     handle = wrap_map_encoder(
         encoder,
         {s: default_diffusion(s, 2, hidden_dim=16, depth=1, num_heads=2) for s in stages},
