@@ -70,12 +70,23 @@ class MaskedAttention(nn.Module):
 
     def forward(self, query: torch.Tensor, context: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
         h = self.num_heads
+        any_valid = key_mask.any(-1)
+        if context.size(1) == 1:
+            return self._one_key(query, context, any_valid)
         q = rearrange(self.q(query), "g l (h c) -> g h l c", h=h)
         k, v = rearrange(self.kv(context), "g l (two h c) -> two g h l c", two=2, h=h)
-        any_valid = key_mask.any(-1)
         safe = key_mask | ~any_valid[:, None]  # a row with no valid key attends to all, then is zeroed
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=safe[:, None, None, :])
         out = self.out(rearrange(out, "g h l c -> g l (h c)"))
+        return out * any_valid[:, None, None].to(out.dtype)
+
+    def _one_key(self, query: torch.Tensor, context: torch.Tensor, any_valid: torch.Tensor) -> torch.Tensor:
+        """One key (a set of single vectors, QCNet's pl2pl rows): the softmax over it is exactly 1,
+        so every query reads its value; the same numbers without a kernel call per row."""
+        value = self.kv(context)[..., self.q.out_features :]  # (k, v) halves, as forward splits them
+        out = self.out(value).expand(-1, query.size(1), -1)
+        if torch.is_grad_enabled():  # keep q in the graph, as the softmax does (its gradient is 0)
+            out = out + 0.0 * self.q(query[:, :1]).sum()
         return out * any_valid[:, None, None].to(out.dtype)
 
 

@@ -100,22 +100,33 @@ class UNet1DDenoiser(Denoiser):
     def _forward(self, x, t, element_mask, point_mask, cond, cond_mask, element_class, context=None):
         b, n, p, _ = x.shape
         mult = 2**self.levels
-        pad = (-p) % mult
-        h = F.pad(rearrange(x, "b n p d -> (b n) d p"), (0, pad))
-        m = F.pad(rearrange(point_mask, "b n p -> (b n) 1 p"), (0, pad)).to(x.dtype)
+        length = p + (-p) % mult
+        rows = F.pad(rearrange(x, "b n p d -> (b n) d p"), (0, length - p))
+        masks = F.pad(rearrange(point_mask, "b n p -> (b n) 1 p"), (0, length - p)).to(x.dtype)
+        groups = length_buckets(masks[:, 0] > 0, mult)
 
-        h = self.inp(h) * m
+        # the first features of each group, cropped to its length (rows are independent here)
+        first = [self.inp(rows[idx, :, :size]) * masks[idx, :, :size] for idx, size in groups]
         if self.neighbours is not None:
             edges = self.neighbours.edges(x[..., :2], point_mask, element_class, *(context or ()))
-            near = self.neighbours(rearrange(h[..., :p], "(b n) c p -> b n p c", b=b), edges)
-            h = h + F.pad(rearrange(near, "b n p c -> (b n) c p"), (0, pad)) * m
-        elem = self.elem_proj(masked_mean(rearrange(h, "g c l -> g l c"), m[:, 0] > 0, dim=1))
-        elem = rearrange(elem, "(b n) c -> b n c", b=b)
+            full = _uncrop(first, groups, rows.size(0), length)
+            near = self.neighbours(rearrange(full[..., :p], "(b n) c p -> b n p c", b=b), edges)
+            near = F.pad(rearrange(near, "b n p c -> (b n) c p"), (0, length - p))
+            first = [h + near[idx, :, :size] * masks[idx, :, :size] for h, (idx, size) in zip(first, groups)]
+        elem = x.new_zeros(rows.size(0), first[0].size(1))
+        for h, (idx, size) in zip(first, groups):
+            elem[idx] = masked_mean(rearrange(h, "g c l -> g l c"), masks[idx, 0, :size] > 0, dim=1)
+        elem = rearrange(self.elem_proj(elem), "(b n) c -> b n c", b=b)
         if self.class_emb is not None and element_class is not None:
             elem = elem + self.class_emb(element_class)
         ctx = self.context(elem, element_mask, cond, cond_mask)
         film = F.silu(rearrange(self.time(t)[:, None] + ctx, "b n c -> (b n) c"))
 
+        out = [self._levels(h, masks[idx, :, :size], film[idx]) for h, (idx, size) in zip(first, groups)]
+        return rearrange(_uncrop(out, groups, rows.size(0), length)[..., :p], "(b n) d p -> b n p d", b=b)
+
+    def _levels(self, h: torch.Tensor, m: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+        """The residual levels and the output layer on ``(G, C, L)`` features with mask ``(G, 1, L)``."""
         skips, masks = [], [m]
         for lvl, blocks in enumerate(self.down):
             for block in blocks:
@@ -131,5 +142,77 @@ class UNet1DDenoiser(Denoiser):
             h = torch.cat([h, skips.pop()], dim=1) * masks[-1]
             for block in blocks:
                 h = block(h, masks[-1], film)
-        h = self.out(F.silu(self.out_norm(h)) * m)[..., :p]
-        return rearrange(h, "(b n) d p -> b n p d", b=b)
+        return self.out(F.silu(self.out_norm(h)) * m)
+
+
+GROUP_COST = 2048
+"""What one more group of rows costs, in padded point slots: every group runs every layer once, a
+fixed cost of a few dozen small kernels (measured on 2 CPU cores at hidden 16, where one group costs
+about what 2,000 slots do; ``benchmarks/qcnet_cost.py``)."""
+
+
+def length_buckets(valid: torch.Tensor, multiple: int) -> list[tuple[slice | torch.Tensor, int]]:
+    """Rows grouped by how far their valid points reach, each group with the length it is cut to.
+
+    Every convolution input of the U-Net is zero beyond a row's last valid point, so a row cut to
+    any length that covers its valid points and is a multiple of ``multiple`` (``2**levels``)
+    gives the same output there. Whole-map layouts (QCNet's: every polygon padded to the longest,
+    a few percent of the slots filled) then cost what their points cost. Candidate lengths are
+    ``multiple`` times powers of two (and the full length); neighbouring ones are merged where
+    the slots a merge pads cost less than a group (:data:`GROUP_COST`), exactly, by dynamic
+    programming over the few candidates. Rows without a valid point join the shortest group.
+    One group spanning every row is returned as
+    ``slice(None)``, with no copy; so is every row, uncut, while ``torch.compile`` /
+    ``torch.export`` trace (the groups depend on the data).
+
+    Shapes:
+        valid: ``(G, L)`` bool, ``L`` a multiple of ``multiple``. Returns ``[(rows, length), ...]``.
+    """
+    full = valid.size(1)
+    if torch.compiler.is_compiling():
+        return [(slice(None), full)]
+    reach = (valid * torch.arange(1, full + 1, device=valid.device)).amax(-1)
+    sizes, size = [], multiple
+    while size < full:
+        sizes.append(size)
+        size *= 2
+    sizes.append(full)
+    bucket = torch.bucketize(reach, torch.tensor(sizes, device=valid.device))
+    empty = reach == 0  # no valid point: nothing to compute, so they ride with the shortest group
+    counts = torch.bincount(bucket[~empty], minlength=len(sizes)).tolist()
+    present = [k for k, c in enumerate(counts) if c]
+    if not present:
+        return [(slice(None), sizes[0])]
+    bucket = bucket.masked_fill(empty, present[0])
+    # best[i]: the cheapest grouping of the first i present buckets; a group ends at its longest
+    best, cut = [0.0], [0]
+    for i in range(1, len(present) + 1):
+        options = [
+            (best[j] + GROUP_COST + sum(counts[k] for k in present[j:i]) * sizes[present[i - 1]], j)
+            for j in range(i)
+        ]
+        cost, j = min(options)
+        best.append(cost)
+        cut.append(j)
+    ends, i = [], len(present)
+    while i:
+        ends.append((cut[i], i))
+        i = cut[i]
+    if len(ends) == 1:
+        return [(slice(None), sizes[present[-1]])]
+    groups = []
+    for j, i in reversed(ends):
+        lo, hi = present[j], present[i - 1]
+        rows = torch.nonzero((bucket >= lo) & (bucket <= hi)).squeeze(1)
+        groups.append((rows, sizes[hi]))
+    return groups
+
+
+def _uncrop(parts: list[torch.Tensor], groups: list, rows: int, length: int) -> torch.Tensor:
+    """Cropped ``(G_k, C, L_k)`` group outputs back into one zero-padded ``(rows, C, length)``."""
+    if len(groups) == 1 and isinstance(groups[0][0], slice):
+        return F.pad(parts[0], (0, length - parts[0].size(-1)))
+    out = parts[0].new_zeros(rows, parts[0].size(1), length)
+    for h, (idx, size) in zip(parts, groups):
+        out[idx, :, :size] = h
+    return out
