@@ -58,6 +58,22 @@ _CONFIG_FIELDS = ("schedule", "t_trunc", "prediction", "loss_reduction")
 _CODEC_FIELDS = ("distance_scale", "height_scale", "position_scale", "orientation")
 _DISTANCE_SCALES = {"pt2pl": 20.0, "pl2pl": 50.0}
 
+#: The refiner each stage gets unless told otherwise (keywords of
+#: :class:`~mapdiffusion.denoisers.DenoiserConfig`; a ``core=`` or size keyword replaces its entry).
+#: Sized by cost on whole Argoverse 2 log maps at upstream's hyperparameters, where one refine
+#: step must stay a small share of the host's encoder (``benchmarks/qcnet_cost.py``, which also
+#: trains these against the Transformer at hidden 64, depth 2, the defaults before, on the map and
+#: the prediction benchmark). pt2pl and cart: the 1-D U-Net, linear in the points where point
+#: attention is quadratic, and it skips the padding of short polygons (QCNet's maps pad every
+#: polygon to the longest); 4 heads in its element context, as the map benchmark's refiners.
+#: pl2pl's rows are sets of single vectors with no ordered axis: the Transformer, as narrow, with
+#: one head across each set (the set attention is most of its cost).
+DEFAULT_DENOISERS: dict[str, dict[str, object]] = {
+    "pt2pl": {"kind": "unet1d", "hidden_dim": 16, "depth": 1, "num_heads": 4},
+    "cart": {"kind": "unet1d", "hidden_dim": 16, "depth": 1, "num_heads": 4},
+    "pl2pl": {"kind": "transformer", "hidden_dim": 16, "depth": 1, "num_heads": 1},
+}
+
 
 def stage_codec(
     stage: str,
@@ -200,7 +216,7 @@ def fit_scales(
 def default_diffusion(
     stage: str,
     input_dim: int | None = None,
-    core: str = "transformer",
+    core: str | None = None,
     *,
     encoder: nn.Module | None = None,
     data: HeteroData | None = None,
@@ -215,14 +231,16 @@ def default_diffusion(
         stage: ``"pt2pl"``, ``"pl2pl"`` or ``"cart"``.
         input_dim: the encoder's ``input_dim`` (2 or 3); None takes ``encoder.input_dim``.
         core: ``"transformer"`` or ``"unet1d"`` (pt2pl and cart only: pl2pl rows are sets of
-            single vectors, with no ordered axis to convolve along).
+            single vectors, with no ordered axis to convolve along); None: the stage's entry of
+            :data:`DEFAULT_DENOISERS`.
         encoder: the host's ``QCNetMapEncoder``: ``input_dim`` and the scales it fixes
             (``pl2pl_radius``).
         data: a representative batch to fit the scales on (needs ``encoder``).
         **kw: codec options of :func:`stage_codec` (``distance_scale``, ``height_scale``,
             ``position_scale``, ``orientation``); :class:`~mapdiffusion.MapDiffusionConfig`
             fields (``t_trunc``, ``prediction``, ``loss_reduction``, ``schedule``); the rest go
-            to :class:`~mapdiffusion.denoisers.DenoiserConfig` (``hidden_dim``, ``depth``, ...).
+            to :class:`~mapdiffusion.denoisers.DenoiserConfig` (``hidden_dim``, ``depth``, ...),
+            over the stage's :data:`DEFAULT_DENOISERS`.
 
     Returns:
         The :class:`~mapdiffusion.MapDiffusion`; pl2pl's has ``min_points = 1``.
@@ -233,7 +251,7 @@ def default_diffusion(
             without ``encoder``.
         TypeError: an unknown keyword.
     """
-    if stage == "pl2pl" and core != "transformer":
+    if stage == "pl2pl" and core not in (None, "transformer"):
         raise ValueError(
             f"pl2pl refines unordered sets of edge descriptors (P = 1); use core='transformer', got {core!r}"
         )
@@ -260,7 +278,10 @@ def default_diffusion(
     codec_kw.update({k: kw.pop(k) for k in _CODEC_FIELDS if k in kw})
     config_kw = {k: kw.pop(k) for k in _CONFIG_FIELDS if k in kw}
     codec = stage_codec(stage, input_dim, **codec_kw)
-    denoiser = DenoiserConfig(kind=core, **kw)
+    denoiser_kw = {**DEFAULT_DENOISERS[stage], **kw}
+    if core is not None:
+        denoiser_kw["kind"] = core
+    denoiser = DenoiserConfig(**denoiser_kw)
     config = MapDiffusionConfig(
         codec=codec, denoiser=denoiser, min_points=1 if stage == "pl2pl" else 2, **config_kw
     )

@@ -197,11 +197,7 @@ def build(seed: int):
 
 def train(train_set, steps, batch_size, seed, stages, host_gradient=1.0):
     encoder, head = build(seed)
-    small = dict(hidden_dim=32, depth=1, num_heads=4)
-    models = {
-        s: default_diffusion(s, 2, **small, **({"distance_scale": RADIUS / 2} if s == "pl2pl" else {}))
-        for s in stages
-    }
+    models = {s: default_diffusion(s, encoder=encoder) for s in stages}  # the defaults, scaled by the host
     handle = wrap_map_encoder(encoder, models, stages=stages, host_gradient=host_gradient)
     params = [*encoder.parameters(), *head.parameters(), *handle.parameters()]
     optimizer = torch.optim.AdamW(params, lr=2e-3)

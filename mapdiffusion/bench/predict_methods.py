@@ -113,6 +113,12 @@ class TrainSettings:
     Args:
         steps, batch_size, lr: AdamW steps under a one-cycle schedule, samples per step, peak rate.
         hidden_dim, refiner_hidden_dim: feature widths of the host and of the refiners.
+        refiner_depth, refiner_heads: blocks and attention heads of the refiners.
+        refiner_sizes: ``"bench"``: every refiner is the variant's core at the three sizes above;
+            ``"library"``: the QCNet-style refiners are what
+            :func:`~mapdiffusion.adapters.qcnet.default_diffusion` builds by default for their
+            stage (core and sizes; the variant's core where it names one the stage takes), the
+            three sizes unused (VectorNet keeps ``"bench"``).
         diffusion_weight: weight of the diffusion loss next to the host loss.
         pl2pl_radius: the QCNet-style host's polygon-to-polygon radius (m).
         ema: decay of an exponential moving average of the weights, evaluated in their place
@@ -126,6 +132,9 @@ class TrainSettings:
     lr: float = 3e-3
     hidden_dim: int = 32
     refiner_hidden_dim: int = 32
+    refiner_depth: int = 1
+    refiner_heads: int = 4
+    refiner_sizes: str = "bench"
     diffusion_weight: float = 10.0
     pl2pl_radius: float = 15.0
     ema: float = 0.0
@@ -134,6 +143,8 @@ class TrainSettings:
     def __post_init__(self) -> None:
         if not 0.0 <= self.ema < 1.0:
             raise ValueError(f"ema must lie in [0, 1), got {self.ema}")
+        if self.refiner_sizes not in ("bench", "library"):
+            raise ValueError(f"refiner_sizes must be 'bench' or 'library', got {self.refiner_sizes!r}")
 
 
 class Trained(nn.Module):
@@ -172,7 +183,9 @@ def build(variant: Variant, pset: PredictionSet, settings: TrainSettings, seed: 
     torch.manual_seed(seed)
     s = pset.samples
     hist, fut = s.history.shape[1] - 1, s.future.shape[1]
-    refiner_kw = dict(hidden_dim=settings.refiner_hidden_dim, depth=1, num_heads=4)
+    refiner_kw = dict(
+        hidden_dim=settings.refiner_hidden_dim, depth=settings.refiner_depth, num_heads=settings.refiner_heads
+    )
     if variant.predictor == "qcnet":
         from mapdiffusion.adapters.qcnet import STAGES, default_diffusion, wrap_map_encoder
 
@@ -187,13 +200,14 @@ def build(variant: Variant, pset: PredictionSet, settings: TrainSettings, seed: 
         refiner = None
         if variant.map in REFINED:
             stages = STAGES if variant.stage == "all" else (variant.stage,)
+            library = settings.refiner_sizes == "library"
             models = {
                 st: default_diffusion(
                     st,
                     2,
                     core="transformer" if st == "pl2pl" else variant.core,
                     **({"distance_scale": host.config.pl2pl_radius / 2} if st == "pl2pl" else {}),
-                    **refiner_kw,
+                    **({} if library else refiner_kw),
                 )
                 for st in stages
             }

@@ -191,6 +191,26 @@ def test_ema_evaluates_the_moving_average_of_the_weights():
         pm.TrainSettings(ema=1.0)
 
 
+def test_refiner_sizes_pick_the_bench_sizes_or_the_adapter_defaults():
+    from mapdiffusion.adapters.qcnet_stages import DEFAULT_DENOISERS
+
+    pset = _toy_set()
+    variant = pm.Variant("qcnet", "online+diffusion", "all", "unet1d")
+    bench = pm.TrainSettings(hidden_dim=16, refiner_hidden_dim=24, refiner_depth=2, refiner_heads=2)
+    refiner = pm.build(variant, pset, bench, seed=0).refiner
+    for stage in ("pt2pl", "cart", "pl2pl"):
+        d = refiner.diffusion[stage].config.denoiser
+        assert (d.hidden_dim, d.depth, d.num_heads) == (24, 2, 2)
+    library = pm.build(
+        variant, pset, pm.TrainSettings(hidden_dim=16, refiner_sizes="library"), seed=0
+    ).refiner
+    for stage, expected in DEFAULT_DENOISERS.items():
+        d = library.diffusion[stage].config.denoiser
+        assert {k: getattr(d, k) for k in expected} == expected
+    with pytest.raises(ValueError, match="refiner_sizes"):
+        pm.TrainSettings(refiner_sizes="tiny")
+
+
 def test_no_map_feeds_the_host_an_empty_map():
     pset = _toy_set()
     inputs, gt_rows = vectornet_inputs(pset, np.array([0, 1]), "none")

@@ -1,0 +1,551 @@
+"""What the QCNet adapter's refiners cost on whole Argoverse 2 log maps, as ratios to the bare encoder.
+
+The reference :class:`~mapdiffusion.models.QCNetMapEncoder` is built at upstream's Argoverse 2
+hyperparameters (hidden 128, 64 frequency bands, one layer, 8 heads of 16, ``pl2pl_radius`` 150 m,
+dropout 0.1, ``input_dim`` 2, 50 historical steps). Each whole log map of the Argoverse 2 sensor
+logs under ``../shared/data`` (every element of :func:`~mapdiffusion.data.read_av2_map`, through
+:func:`~mapdiffusion.models.map_to_heterodata`) is one scene; its online map is the ground truth
+moved by a per-element offset (0.3 m) and per-point noise (0.05 m), stored beside it
+(:func:`~mapdiffusion.adapters.qcnet.with_ground_truth`). For every refiner set (``new``: what
+:func:`~mapdiffusion.adapters.qcnet.default_diffusion` builds now; ``old`` with ``--old``: the
+defaults before issue 15, :data:`OLD_DEFAULTS`) and every stage set (pt2pl, cart, pl2pl, all
+three), a deep copy of the encoder is wrapped with one refinement step, its refiners' weights moved
+off their identity start, and three things are timed:
+
+* ``eval``: ``encoder(data)`` in eval mode, no grad;
+* ``train``: forward + backward in train mode, the sum of the encoder's outputs as the host loss;
+* ``train+diff``: the same plus :meth:`~mapdiffusion.adapters.qcnet.QCNetMapDiffusion.diffusion_loss`.
+
+Each is a ratio to the unwrapped encoder (``eval`` to its eval forward, the two training steps to
+its training step), measured in the same repeat: all variants run in turn in every repeat (the
+order rotates), and the table gives the median ratio over repeats. ``diff adds`` is the wrapped
+training step with the diffusion loss over the one without it. At 1 and 2 threads
+(``torch.set_num_threads``)::
+
+    python benchmarks/qcnet_cost.py [--repeats 5] [--old] [--out runs/qcnet_cost.json]
+    python benchmarks/qcnet_cost.py --quick          # smoke test: one map, 1 thread, 1 repeat
+    python benchmarks/qcnet_cost.py --quality map predict --predict-quick --seeds 0 1 2
+
+``--quality`` trains the old and the new defaults side by side on the two benchmarks' data and
+protocols: ``map``, bench-map's default run with one learned method, the cart stage's refiner
+(:data:`MAP_REFINERS`) on the map benchmark's Cartesian patches; ``predict``, bench-predict's
+QCNet-style rows for every stage (``--predict-quick``: its quick budget). The tables give the
+default setting of each on the test split. Without the data folder the script says so and exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch_geometric.data import Batch, HeteroData
+
+from mapdiffusion.adapters.qcnet import STAGES, default_diffusion, with_ground_truth, wrap_map_encoder
+from mapdiffusion.models import QCNetMapEncoder
+from mapdiffusion.models.map_heterodata import map_to_heterodata
+
+HOST = dict(
+    dataset="argoverse_v2",
+    input_dim=2,
+    hidden_dim=128,
+    num_historical_steps=50,
+    pl2pl_radius=150.0,
+    num_freq_bands=64,
+    num_layers=1,
+    num_heads=8,
+    head_dim=16,
+    dropout=0.1,
+)
+"""Upstream QCNet's map encoder for Argoverse 2 (its ``QCNet`` defaults and AV2 config)."""
+
+OLD_DEFAULTS: dict[str, dict[str, object]] = {
+    stage: dict(core="transformer", hidden_dim=64, depth=2, num_heads=4) for stage in STAGES
+}
+"""What ``default_diffusion`` built before issue 15: the Transformer core at ``DenoiserConfig``'s
+defaults (hidden 64, depth 2, 4 heads) for every stage."""
+
+NEW_DEFAULTS: dict[str, dict[str, object]] = {stage: {} for stage in STAGES}
+"""``default_diffusion``'s own defaults, whatever they are when the script runs."""
+
+STAGE_SETS = (("pt2pl",), ("cart",), ("pl2pl",), STAGES)
+TARGETS = {"pt2pl": 1.15, "cart": 1.15, "pl2pl": 1.30, "all": 1.50}
+"""Issue 15: the most one refinement step may cost, eval forward, as a ratio to the bare encoder."""
+DIFFUSION_TARGET = 1.50
+"""Issue 15: the most the diffusion loss may add to a (wrapped) training step, as a ratio."""
+OFFSET_M, JITTER_M = 0.3, 0.05
+
+
+def stage_name(stages: tuple[str, ...]) -> str:
+    return "all" if set(stages) == set(STAGES) else "+".join(stages)
+
+
+def data_root(given: Path | None) -> Path:
+    if given is not None:
+        return given
+    default = Path(__file__).resolve().parents[2] / "shared" / "data"
+    return Path(os.environ.get("MAPDIFFUSION_DATA", default))
+
+
+def log_maps(root: Path, count: int, seed: int = 0) -> list[tuple[str, HeteroData]]:
+    """The whole maps of the first ``count`` Argoverse 2 sensor logs under ``root``: online map
+    (the ground truth moved) with the ground truth stored beside it."""
+    from mapdiffusion.data import discover_scenes
+
+    refs = [r for r in discover_scenes(root) if r.name.startswith("av2-sensor")][:count]
+    if len(refs) < count:
+        raise FileNotFoundError(f"{count} Argoverse 2 sensor logs needed under {root}, found {len(refs)}")
+    rng = np.random.default_rng(seed)
+    out = []
+    for ref in refs:
+        m = ref.load().map
+        elements, classes = list(m.elements), list(m.classes)
+        online = [
+            e + rng.normal(scale=OFFSET_M, size=(1, 2)) + rng.normal(scale=JITTER_M, size=e.shape)
+            for e in elements
+        ]
+        out.append(
+            (
+                ref.name,
+                with_ground_truth(map_to_heterodata(online, classes), map_to_heterodata(elements, classes)),
+            )
+        )
+    return out
+
+
+def describe(data: HeteroData, encoder: QCNetMapEncoder) -> dict[str, int]:
+    edges, _ = encoder.pl2pl_edges(data, data["map_polygon"].position)
+    points = torch.bincount(data["map_point", "to", "map_polygon"].edge_index[1])
+    return {
+        "polygons": int(data["map_polygon"].num_nodes),
+        "points": int(data["map_point"].num_nodes),
+        "pl2pl_edges": int(edges.size(1)),
+        "longest_polygon_points": int(points.max()),
+    }
+
+
+def build_refiners(
+    encoder: QCNetMapEncoder, config: dict[str, dict], stages: tuple[str, ...], fit: HeteroData, seed: int
+) -> dict:
+    """Refiners for ``stages`` (scales fitted on ``fit``), weights moved off the identity start so
+    that they refine (the time does not depend on the weights)."""
+    torch.manual_seed(seed)
+    models = {s: default_diffusion(s, encoder=encoder, data=fit, **config[s]) for s in stages}
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for model in models.values():
+            for p in model.parameters():
+                p.add_(torch.randn(p.shape, generator=gen, dtype=p.dtype) * 0.02)
+    return models
+
+
+def _clock(fn: Callable[[], None]) -> float:
+    start = time.perf_counter()
+    fn()
+    return (time.perf_counter() - start) * 1e3
+
+
+def _calls(encoder, handle, data, gen):
+    params = [*encoder.parameters(), *(handle.parameters() if handle is not None else ())]
+
+    def clear():
+        for p in params:
+            p.grad = None
+
+    def evaluate():
+        encoder.eval()
+        with torch.no_grad():
+            encoder(data)
+
+    def train(diffusion: bool):
+        def step():
+            encoder.train()
+            out = encoder(data)
+            loss = out["x_pt"].sum() + out["x_pl"].sum()
+            if diffusion:
+                loss = loss + handle.diffusion_loss(data, gen)
+            loss.backward()
+
+        return step
+
+    calls = {"eval": evaluate, "train": train(False)}
+    if handle is not None:
+        calls["train+diff"] = train(True)
+    return clear, calls
+
+
+def time_map(
+    name: str,
+    data: HeteroData,
+    encoder: QCNetMapEncoder,
+    configs: dict[str, dict],
+    fit: HeteroData,
+    stage_sets,
+    threads: int,
+    repeats: int,
+) -> list[dict]:
+    """Every (config, stage set, mode) against the bare encoder on one map, interleaved."""
+    torch.set_num_threads(threads)
+    gen = torch.Generator().manual_seed(0)
+    variants = [("bare", "-", None, encoder)]
+    for cname, config in configs.items():
+        for stages in stage_sets:
+            host = copy.deepcopy(encoder)
+            handle = wrap_map_encoder(host, build_refiners(host, config, stages, fit, 1), stages=stages)
+            variants.append((cname, stage_name(stages), handle, host))
+    jobs = []  # (variant key, mode, clear, fn)
+    for cname, sname, handle, host in variants:
+        clear, calls = _calls(host, handle, data, gen)
+        jobs += [((cname, sname), mode, clear, fn) for mode, fn in calls.items()]
+    for _, _, clear, fn in jobs:  # warm-up (and the once-per-stage scale check)
+        clear()
+        fn()
+    times: dict[tuple, list[float]] = {(key, mode): [] for key, mode, _, _ in jobs}
+    for r in range(repeats):
+        shift = (r * 7) % len(jobs)
+        for key, mode, clear, fn in jobs[shift:] + jobs[:shift]:
+            clear()
+            times[(key, mode)].append(_clock(fn))
+    for _, _, clear, _ in jobs:
+        clear()
+    bare_eval, bare_train = times[(("bare", "-"), "eval")], times[(("bare", "-"), "train")]
+    rows = [
+        {
+            "map": name,
+            "threads": threads,
+            "config": "bare",
+            "stages": "-",
+            "eval_ms": statistics.median(bare_eval),
+            "train_ms": statistics.median(bare_train),
+        }
+    ]
+
+    def ratio(a, b):
+        return statistics.median(x / y for x, y in zip(a, b))
+
+    for cname, sname, handle, _ in variants[1:]:
+        t = {mode: times[((cname, sname), mode)] for mode in ("eval", "train", "train+diff")}
+        rows.append(
+            {
+                "map": name,
+                "threads": threads,
+                "config": cname,
+                "stages": sname,
+                "eval_ms": statistics.median(t["eval"]),
+                "train_ms": statistics.median(t["train"]),
+                "train_diff_ms": statistics.median(t["train+diff"]),
+                "eval_x": ratio(t["eval"], bare_eval),
+                "train_x": ratio(t["train"], bare_train),
+                "train_diff_x": ratio(t["train+diff"], bare_train),
+                "diff_adds_x": ratio(t["train+diff"], t["train"]),
+                "refiner_parameters": sum(p.numel() for p in handle.parameters()),
+            }
+        )
+        handle.remove()
+    return rows
+
+
+def _mark(value: float, limit: float | None) -> str:
+    return f"{value:.2f}" + ("" if limit is None or value <= limit else " ✗")
+
+
+def cost_table(rows: list[dict]) -> str:
+    lines = [
+        "| threads | map | refiners | stages | eval × | train × | train+diff × | diff adds × | eval ms | train+diff ms |",
+        "|---:|---|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        if r["config"] == "bare":
+            lines.append(
+                f"| {r['threads']} | {r['map']} | bare encoder | - | 1 | 1 | | | {r['eval_ms']:.0f} | "
+                f"{r['train_ms']:.0f} (train) |"
+            )
+            continue
+        lines.append(
+            f"| {r['threads']} | {r['map']} | {r['config']} | {r['stages']} | "
+            f"{_mark(r['eval_x'], TARGETS[r['stages']])} | {r['train_x']:.2f} | {r['train_diff_x']:.2f} | "
+            f"{_mark(r['diff_adds_x'], DIFFUSION_TARGET)} | {r['eval_ms']:.0f} | {r['train_diff_ms']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def resolved(encoder: QCNetMapEncoder, configs: dict[str, dict], fit: HeteroData) -> dict:
+    """The denoiser each config builds per stage (JSON)."""
+    out = {}
+    for cname, config in configs.items():
+        out[cname] = {}
+        for s in STAGES:
+            d = default_diffusion(s, encoder=encoder, data=fit, **config[s]).config.denoiser
+            out[cname][s] = {
+                k: v
+                for k, v in d.to_dict().items()
+                if k in ("kind", "hidden_dim", "depth", "num_heads", "channel_mult")
+            }
+    return out
+
+
+def run_cost(args, maps: list[tuple[str, HeteroData]]) -> dict:
+    torch.manual_seed(0)
+    encoder = QCNetMapEncoder(**HOST)
+    fit = Batch.from_data_list([d for _, d in maps])
+    configs = {"old": OLD_DEFAULTS, "new": NEW_DEFAULTS} if args.old else {"new": NEW_DEFAULTS}
+    threads = (1,) if args.quick else tuple(args.threads)
+    repeats = 1 if args.quick else args.repeats
+    info = {
+        "torch": torch.__version__,
+        "machine": platform.machine(),
+        "load_average_before": os.getloadavg(),
+        "repeats": repeats,
+        "host": HOST,
+        "maps": {name: describe(d, encoder) for name, d in maps},
+        "refiners": resolved(encoder, configs, fit),
+    }
+    print(f"torch {info['torch']}; maps: {json.dumps(info['maps'])}")
+    print(f"refiners: {json.dumps(info['refiners'])}")
+    rows = []
+    start = time.perf_counter()
+    for t in threads:
+        for name, data in maps:
+            load = os.getloadavg()[0]
+            rows += time_map(name, data, encoder, configs, fit, STAGE_SETS, t, repeats)
+            print(
+                f"  {name}, {t} thread(s): done ({time.perf_counter() - start:.0f} s; load average "
+                f"{load:.2f} before, {os.getloadavg()[0]:.2f} after)",
+                flush=True,
+            )
+            if args.out is not None:  # what is done survives an interrupted run
+                args.out.parent.mkdir(parents=True, exist_ok=True)
+                args.out.write_text(
+                    json.dumps({**info, "rows": rows, "partial": True}, indent=2, default=str)
+                )
+    info["load_average_after"] = os.getloadavg()
+    print(
+        f"\nmedian over {repeats} interleaved repeats; load average before {info['load_average_before'][0]:.2f}, "
+        f"after {info['load_average_after'][0]:.2f}; ✗: above issue 15's target "
+        f"(eval: pt2pl, cart {TARGETS['pt2pl']}, pl2pl {TARGETS['pl2pl']}, all {TARGETS['all']}; "
+        f"diff adds {DIFFUSION_TARGET})\n"
+    )
+    print(cost_table(rows))
+    return {**info, "rows": rows}
+
+
+# --------------------------------------------------------------------------- quality
+
+MAP_REFINERS = {"old": ("transformer", 64, 2), "new": ("unet1d", 16, 1)}
+"""The map benchmark's refiner (``mapdiffusion.bench.map_bench``: Cartesian codec, 4 heads) as the
+cart stage's old and new default denoiser: (core, hidden, depth)."""
+
+MAP_COLUMNS = ("l2_m", "chamfer_m", "heading_deg")
+PREDICT_COLUMNS = ("minADE", "minFDE", "MR")
+
+
+def _map_rows(result: dict, name: str) -> list[dict]:
+    """The default setting (deterministic start, 1 step) of the learned refiner and of its
+    regression twin, and the online map, on every condition of the test split."""
+    out = []
+    for r in result["rows"]:
+        if r["split"] != "test":
+            continue
+        learned = r["method"] in (name, f"{name}:regression") and (r["start"], r["steps"]) == (
+            "deterministic",
+            1,
+        )
+        if learned or r["method"] == "identity":
+            out.append(r)
+    return out
+
+
+def run_map_quality(root: Path, out: Path, quick: bool = False) -> dict:
+    """bench-map's default run (``quick``: its quick run), once with each default as its one
+    learned method."""
+    from dataclasses import replace
+
+    from mapdiffusion.bench import map_bench as mb
+    from mapdiffusion.bench.map_methods import LearnedMethod
+
+    results = {}
+    for name, (core, hidden, depth) in MAP_REFINERS.items():
+        base = mb.BenchConfig.quick() if quick else mb.BenchConfig()
+        cfg = replace(base, methods=(LearnedMethod(core, core),), hidden_dim=hidden, depth=depth)
+        started = time.perf_counter()
+        result = mb.run(root, out / "map", cfg=cfg)
+        results[name] = {
+            "rows": _map_rows(result, core),
+            "method": core,
+            "seconds": time.perf_counter() - started,
+        }
+        print(
+            f"  bench-map, {name} ({core}, hidden {hidden}, depth {depth}): {results[name]['seconds']:.0f} s",
+            flush=True,
+        )
+    return results
+
+
+def map_quality_table(results: dict) -> str:
+    lines = [
+        "bench-map test split, default setting (deterministic start, 1 step); moved: severity 0, m per point",
+        "| condition | online L2 | old L2 | new L2 | online Chamfer | old Chamfer | new Chamfer | old heading° | new heading° | old moved | new moved |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    keyed = {
+        name: {(r["method"], r["severity"], r["component"]): r for r in res["rows"]}
+        for name, res in results.items()
+    }
+    conditions = sorted({(r["severity"], r["component"]) for r in results["old"]["rows"]})
+    for twin in ("", ":regression"):
+        for severity, component in conditions:
+            on = keyed["old"][("identity", severity, component)]
+            old = keyed["old"].get((results["old"]["method"] + twin, severity, component))
+            new = keyed["new"].get((results["new"]["method"] + twin, severity, component))
+            if old is None or new is None:
+                continue
+            moved = lambda r: f"{r['moved_clean_m']:.3f}" if "moved_clean_m" in r else ""  # noqa: E731
+            lines.append(
+                f"| {severity:g} {component}{twin} | {on['l2_m']:.3f} | {old['l2_m']:.3f} | {new['l2_m']:.3f} | "
+                f"{on['chamfer_m']:.3f} | {old['chamfer_m']:.3f} | {new['chamfer_m']:.3f} | "
+                f"{old['heading_deg']:.2f} | {new['heading_deg']:.2f} | {moved(old)} | {moved(new)} |"
+            )
+    return "\n".join(lines)
+
+
+def run_predict_quality(
+    root: Path, out: Path, seeds: tuple[int, ...], horizon: float, quick: bool = False
+) -> dict:
+    """bench-predict's QCNet-style rows, the refiners at the old and at the new defaults.
+
+    Old: every stage the Transformer at hidden 64, depth 2, 4 heads (``DenoiserConfig``'s
+    defaults, what ``default_diffusion`` built before issue 15). New: ``default_diffusion``'s own
+    defaults (``TrainSettings(refiner_sizes="library")``). Everything else is bench-predict's
+    default training; the online and ground-truth rows are trained once.
+    """
+    from dataclasses import replace
+
+    from mapdiffusion.bench import predict_bench as pb
+    from mapdiffusion.bench import predict_methods as pm
+
+    base = pb.PredictBenchConfig.quick() if quick else pb.PredictBenchConfig()
+    stages = ("pt2pl", "cart", "pl2pl", "all")
+    runs = {
+        "old": (
+            replace(base.train, refiner_hidden_dim=64, refiner_depth=2, refiner_heads=4),
+            [pm.Variant("qcnet", "online"), pm.Variant("qcnet", "gt")]
+            + [pm.Variant("qcnet", "online+diffusion", s, "transformer") for s in stages],
+        ),
+        "new": (
+            replace(base.train, refiner_sizes="library"),
+            [
+                pm.Variant("qcnet", "online+diffusion", s, "transformer" if s == "pl2pl" else "unet1d")
+                for s in stages
+            ],
+        ),
+    }
+    results = {}
+    for name, (settings, variants) in runs.items():
+        cfg = replace(base, seeds=tuple(seeds), horizons=(horizon,), train=settings, variants=tuple(variants))
+        started = time.perf_counter()
+        result = pb.run(root, out / "predict" / name, cfg=cfg)
+        rows = [r for r in result["rows"] if r["split"] == "test"]
+        results[name] = {"rows": rows, "seconds": time.perf_counter() - started}
+        print(f"  bench-predict, {name}: {results[name]['seconds']:.0f} s", flush=True)
+    return results
+
+
+def predict_quality_table(results: dict) -> str:
+    def stats(rows, stage, subset):
+        picked = [r for r in rows if r["stage"] == stage and r["subset"] == subset]
+        return (
+            {
+                m: (statistics.fmean(r[m] for r in picked), statistics.pstdev(r[m] for r in picked))
+                for m in PREDICT_COLUMNS
+            }
+            if picked
+            else None
+        )
+
+    lines = [
+        "bench-predict test split, QCNet-style host, mean ± std over seeds",
+        "| subset | map | stage | " + " | ".join(f"old {m} | new {m}" for m in PREDICT_COLUMNS) + " |",
+        "|---|---|---|" + "---:|---:|" * len(PREDICT_COLUMNS),
+    ]
+    fmt = lambda v: "" if v is None else f"{v[0]:.3f} ± {v[1]:.3f}"  # noqa: E731
+    for subset in ("all", "turning"):
+        for mp in ("online", "gt"):
+            base = stats([r for r in results["old"]["rows"] if r["map"] == mp], "-", subset)
+            if base is not None:
+                cells = " | ".join(f"{fmt(base[m])} | " for m in PREDICT_COLUMNS)
+                lines.append(f"| {subset} | {mp} | - | {cells} |")
+        for stage in ("pt2pl", "cart", "pl2pl", "all"):
+            old = stats(results["old"]["rows"], stage, subset)
+            new = stats(results["new"]["rows"], stage, subset)
+            cells = " | ".join(f"{fmt(old and old[m])} | {fmt(new and new[m])}" for m in PREDICT_COLUMNS)
+            lines.append(f"| {subset} | online+diffusion | {stage} | {cells} |")
+    return "\n".join(lines)
+
+
+def run_quality(args, root: Path) -> dict:
+    out = args.work or Path("runs") / "qcnet_cost_quality"
+    print(f"data {root}; work folder {out}")
+    results = {}
+    if "map" in args.quality:
+        results["map"] = run_map_quality(root, out, args.quick)
+    if "predict" in args.quality:
+        quick = args.quick or args.predict_quick
+        results["predict"] = run_predict_quality(root, out, tuple(args.seeds), args.horizon, quick)
+    print()
+    if "map" in results:
+        print(map_quality_table(results["map"]) + "\n")
+    if "predict" in results:
+        print(predict_quality_table(results["predict"]))
+    return results
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=None, help="the shared data folder")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--old", action="store_true", help="also time the defaults before issue 15")
+    parser.add_argument("--quick", action="store_true", help="smoke test: one map, 1 thread, 1 repeat")
+    parser.add_argument(
+        "--quality",
+        nargs="+",
+        choices=["map", "predict"],
+        default=None,
+        help="old against new defaults, trained: bench-map's and bench-predict's numbers",
+    )
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="--quality predict: seeds")
+    parser.add_argument(
+        "--predict-quick", action="store_true", help="--quality predict: bench-predict's quick budget"
+    )
+    parser.add_argument("--horizon", type=float, default=3.0, help="--quality predict: future (s)")
+    parser.add_argument("--work", type=Path, default=None, help="--quality: the benchmarks' output folder")
+    parser.add_argument("--out", type=Path, default=None, help="JSON file to write the results to")
+    args = parser.parse_args()
+    root = data_root(args.data)
+    if args.quality:
+        if not root.is_dir():
+            print(f"skipped: no data folder at {root}")
+            return
+        result = run_quality(args, root)
+    else:
+        try:  # the data first, so that only a missing folder or reader skips the run
+            maps = log_maps(root, 1 if args.quick else 2)
+        except (FileNotFoundError, ImportError) as err:
+            print(f"skipped: the Argoverse 2 logs are not available ({err})")
+            return
+        result = run_cost(args, maps)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main()
