@@ -18,7 +18,7 @@ import pickle
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
-from collections import Counter, deque
+from collections import deque
 from collections.abc import Callable
 from functools import reduce
 from pathlib import Path
@@ -28,17 +28,19 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mapdiffusion.data import DataFormatError, ElementArrays, Scene, from_layout
+from mapdiffusion.data import ElementArrays, Scene, from_layout
 from mapdiffusion.data.av2 import read_av2_map
 from mapdiffusion.data.commonroad import read_commonroad
 from mapdiffusion.data.nuscenes import read_scenarionet
 from mapdiffusion.data.schema import MapData
 from mapdiffusion.data.womd import read_womd
 
+from .fuzzing import Tally
+
 EXAMPLES = 100
 """Hypothesis examples per test; each reader has two tests (bytes and structure; lists and arrays)."""
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-TALLY: Counter[tuple[str, str]] = Counter()
+TALLY = Tally()
 """(reader, "parsed" or "refused") -> cases, for the summary."""
 
 RETYPED = ("x", 1, 2.5, True, None, [], {})
@@ -71,35 +73,13 @@ def assert_valid(result: object) -> None:
 
 
 def expect_clean(reader: str, read: Callable[[], object], path: Path) -> None:
-    """Read once: a valid result, or a DataFormatError naming ``path`` (or a file in it) and a field."""
-    try:
-        result = read()
-    except DataFormatError as error:
-        TALLY[reader, "refused"] += 1
-        assert error.field, error
-        assert error.path == path or path in error.path.parents, (error.path, path)
-        assert str(error).startswith(f"{error.path}: field {error.field!r}: "), str(error)
-        return
-    TALLY[reader, "parsed"] += 1
-    assert_valid(result)
+    TALLY.expect_clean(reader, read, path, assert_valid)
 
 
 @pytest.fixture(scope="module", autouse=True)
 def _summary(request):
     yield
-    readers = sorted({r for r, _ in TALLY})
-    lines = [
-        f"  {r}: {TALLY[r, 'parsed'] + TALLY[r, 'refused']} cases "
-        f"({TALLY[r, 'parsed']} parsed, {TALLY[r, 'refused']} refused)"
-        for r in readers
-    ]
-    plugins = request.config.pluginmanager
-    reporter, capture = plugins.get_plugin("terminalreporter"), plugins.get_plugin("capturemanager")
-    if reporter is not None and capture is not None and lines:
-        with capture.global_and_fixture_disabled():  # teardown output is captured otherwise
-            reporter.write_line(f"\n{Path(__file__).name}: fuzz cases per reader")
-            for line in lines:
-                reporter.write_line(line)
+    TALLY.report(request, Path(__file__).name)
 
 
 # ---------------------------------------------------------------- breaking inputs

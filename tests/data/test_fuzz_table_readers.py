@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import io
 import math
-from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
@@ -21,9 +20,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mapdiffusion.data import DataFormatError, MapPatch, Scene
+from mapdiffusion.data import MapPatch, Scene
 from mapdiffusion.data.av2 import read_av2_forecasting_scenario, read_av2_sensor_log
 from mapdiffusion.data.cache import load_patches, save_patches
+
+from .fuzzing import Tally
 
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
@@ -32,7 +33,7 @@ feather = pytest.importorskip("pyarrow.feather")
 EXAMPLES = 100
 """Hypothesis examples per test; each reader has a bytes test and a structure test."""
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-TALLY: Counter[tuple[str, str]] = Counter()
+TALLY = Tally()
 """(reader, "parsed" or "refused") -> cases, for the summary."""
 NONFINITE = (math.nan, math.inf, -math.inf)
 
@@ -61,35 +62,13 @@ def assert_valid(result: object) -> None:
 
 
 def expect_clean(reader: str, read: Callable[[], object], path: Path) -> None:
-    """Read once: a valid result, or a DataFormatError naming ``path`` (or a file in it) and a field."""
-    try:
-        result = read()
-    except DataFormatError as error:
-        TALLY[reader, "refused"] += 1
-        assert error.field, error
-        assert error.path == path or path in error.path.parents, (error.path, path)
-        assert str(error).startswith(f"{error.path}: field {error.field!r}: "), str(error)
-        return
-    TALLY[reader, "parsed"] += 1
-    assert_valid(result)
+    TALLY.expect_clean(reader, read, path, assert_valid)
 
 
 @pytest.fixture(scope="module", autouse=True)
 def _summary(request):
     yield
-    readers = sorted({r for r, _ in TALLY})
-    lines = [
-        f"  {r}: {TALLY[r, 'parsed'] + TALLY[r, 'refused']} cases "
-        f"({TALLY[r, 'parsed']} parsed, {TALLY[r, 'refused']} refused)"
-        for r in readers
-    ]
-    plugins = request.config.pluginmanager
-    reporter, capture = plugins.get_plugin("terminalreporter"), plugins.get_plugin("capturemanager")
-    if reporter is not None and capture is not None and lines:
-        with capture.global_and_fixture_disabled():  # teardown output is captured otherwise
-            reporter.write_line(f"\n{Path(__file__).name}: fuzz cases per reader")
-            for line in lines:
-                reporter.write_line(line)
+    TALLY.report(request, Path(__file__).name)
 
 
 # ---------------------------------------------------------------- breaking inputs
