@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from mapdiffusion import samplers
+from mapdiffusion import samplers, sparse
 from mapdiffusion._validation import (
     check_context,
     check_finite,
@@ -87,17 +87,6 @@ class SampleOutput:
     mean: torch.Tensor
     spread: torch.Tensor
     timesteps: torch.Tensor
-
-
-SPARSE_FILL = 0.25
-"""A map whose valid points fill less than this share of its padded slots is refined on its valid
-points (:meth:`MapDiffusion.refine`): the same numbers, without the per-point work on padding."""
-
-
-def _sparse(point_mask: torch.Tensor) -> bool:
-    if torch.compiler.is_compiling():  # the choice depends on the data: traced programs stay padded
-        return False
-    return int(point_mask.sum()) < SPARSE_FILL * point_mask.numel()
 
 
 class MapDiffusion(nn.Module):
@@ -482,9 +471,18 @@ class MapDiffusion(nn.Module):
         if x.shape[1] == 0:
             return RefineOutput(online.clone(), self.truncation.inference_timesteps(num_steps))
         masks = (element_mask, point_mask, cond, cond_mask, element_class)
-        if self.trust is None and hold is None and sampler == "ddim" and eta == 0 and _sparse(point_mask):
+        if (
+            self.trust is None
+            and hold is None
+            and sampler == "ddim"
+            and eta == 0
+            and sparse.is_sparse(point_mask)
+        ):
             ctx = self._context(context_polylines, context_mask, x.shape[0])
-            return self._refine_sparse(online, x, (*masks, *ctx), num_steps, start, generator)
+            refined, timesteps = sparse.refine_valid_points(
+                self, online, x, (*masks, *ctx), num_steps, start, generator
+            )
+            return RefineOutput(refined, timesteps)
         z = self.codec.encode(x)
         x_start = z
         if start == "noised":
@@ -515,32 +513,6 @@ class MapDiffusion(nn.Module):
             changed = choice != ONLINE
             refined = torch.where(changed[..., None, None], refined, online)
         return RefineOutput(refined, out.timesteps, changed, trust, spread, choice)
-
-    def _refine_sparse(self, online, x, masks, num_steps, start, generator) -> RefineOutput:
-        """:meth:`refine` (deterministic DDIM, no trust head) with its per-point work on the valid
-        points alone: the codec, the start noise and the sampler's arithmetic. Only the denoiser
-        sees the padded map. The numbers are those of the padded path, bit for bit (every step
-        but the denoiser is per point, and the denoiser reads no padded slot); a whole QCNet map,
-        every polygon padded to the longest, fills a few percent of its slots."""
-        b, n, p, d = x.shape
-        slot = masks[1].reshape(-1).nonzero().squeeze(1)
-        x_valid = x.reshape(-1, d)[slot]
-        z = self.codec.encode(x_valid)
-        x_start = z
-        if start == "noised":  # drawn for the padded map, as the padded path draws it
-            eps = torch.randn((b, n, p, z.size(-1)), generator=generator, dtype=z.dtype).to(z.device)
-            x_start = z + self.noise_scale() * eps.reshape(-1, z.size(-1))[slot]
-
-        def denoise(xs, t):
-            padded = xs.new_zeros(b * n * p, xs.size(-1)).index_copy(0, slot, xs).view(b, n, p, -1)
-            x0 = self._x0_hat(padded, t[:1].expand(b), *masks)
-            return x0.reshape(-1, xs.size(-1))[slot]
-
-        grid = self.truncation.inference_timesteps(num_steps)
-        out = samplers.ddim(denoise, x_start, grid, self.schedule)
-        refined = self.codec.apply_refinement(x_valid, z, out.sample)
-        refined = online.reshape(-1, d).index_copy(0, slot, refined).view(online.shape)
-        return RefineOutput(refined, out.timesteps)
 
     def sample(
         self,

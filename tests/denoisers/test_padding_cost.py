@@ -157,7 +157,7 @@ def test_one_key_attention_equals_the_softmax_over_it(kv_dim):
 @pytest.mark.parametrize("num_steps", [1, 3])
 def test_a_sparse_map_is_refined_on_its_valid_points_with_the_same_numbers(monkeypatch, start, num_steps):
     from mapdiffusion import MapDiffusion, MapDiffusionConfig, polar
-    from mapdiffusion import diffusion as md
+    from mapdiffusion import sparse as md
 
     torch.manual_seed(0)
     model = MapDiffusion(

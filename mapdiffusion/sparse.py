@@ -1,0 +1,59 @@
+"""Refining a mostly padded map on its valid points: the same numbers, without the padding's work.
+
+A whole QCNet map pads every polygon to the longest, so its ``(B, N, P)`` layout holds a point in a
+few percent of its slots. :meth:`~mapdiffusion.MapDiffusion.refine` (deterministic DDIM, no trust
+head) then runs its per-point work here: the codec, the start noise and the sampler's arithmetic on
+the valid points alone; only the denoiser sees the padded map. Every step but the denoiser is per
+point, and the denoiser reads no padded slot, so the result is the padded path's, bit for bit.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from mapdiffusion import samplers
+
+SPARSE_FILL = 0.25
+"""A map whose valid points fill less than this share of its padded slots is refined here."""
+
+
+def is_sparse(point_mask: torch.Tensor) -> bool:
+    """Does ``point_mask`` fill less than :data:`SPARSE_FILL` of its slots? (False while traced:
+    the choice depends on the data, so traced programs stay padded.)"""
+    if torch.compiler.is_compiling():
+        return False
+    return int(point_mask.sum()) < SPARSE_FILL * point_mask.numel()
+
+
+def refine_valid_points(model, online, x, masks, num_steps: int, start: str, generator):
+    """``model.refine``'s deterministic DDIM on the valid points of ``x``.
+
+    Args:
+        model: the :class:`~mapdiffusion.MapDiffusion`.
+        online: the map as the caller gave it (its padded slots are returned as given).
+        x: the checked map, zero at padded slots.
+        masks: the denoiser's masks and conditions, ``point_mask`` second.
+        start: ``"deterministic"`` or ``"noised"``; the noise is drawn for the padded map, as the
+            padded path draws it, so seeded results are the same.
+
+    Shapes:
+        online, x: ``(B, N, P, D)``. Returns ``(refined (B, N, P, D), timesteps)``.
+    """
+    b, n, p, d = x.shape
+    slot = masks[1].reshape(-1).nonzero().squeeze(1)
+    x_valid = x.reshape(-1, d)[slot]
+    z = model.codec.encode(x_valid)
+    x_start = z
+    if start == "noised":
+        eps = torch.randn((b, n, p, z.size(-1)), generator=generator, dtype=z.dtype).to(z.device)
+        x_start = z + model.noise_scale() * eps.reshape(-1, z.size(-1))[slot]
+
+    def denoise(xs, t):
+        padded = xs.new_zeros(b * n * p, xs.size(-1)).index_copy(0, slot, xs).view(b, n, p, -1)
+        x0 = model._x0_hat(padded, t[:1].expand(b), *masks)
+        return x0.reshape(-1, xs.size(-1))[slot]
+
+    grid = model.truncation.inference_timesteps(num_steps)
+    out = samplers.ddim(denoise, x_start, grid, model.schedule)
+    refined = model.codec.apply_refinement(x_valid, z, out.sample)
+    return online.reshape(-1, d).index_copy(0, slot, refined).view(online.shape), out.timesteps
