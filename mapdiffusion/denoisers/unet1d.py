@@ -160,10 +160,9 @@ def length_buckets(valid: torch.Tensor, multiple: int) -> list[tuple[slice | tor
     a few percent of the slots filled) then cost what their points cost. Candidate lengths are
     ``multiple`` times powers of two (and the full length); neighbouring ones are merged where
     the slots a merge pads cost less than a group (:data:`GROUP_COST`), exactly, by dynamic
-    programming over the few candidates. Rows without a valid point join the shortest group.
-    One group spanning every row is returned as
-    ``slice(None)``, with no copy; so is every row, uncut, while ``torch.compile`` /
-    ``torch.export`` trace (the groups depend on the data).
+    programming over the few candidates. Rows without a valid point join the shortest group. One
+    group spanning every row is returned as ``slice(None)``, with no copy; so is every row, uncut,
+    while ``torch.compile`` / ``torch.export`` trace (the groups depend on the data).
 
     Shapes:
         valid: ``(G, L)`` bool, ``L`` a multiple of ``multiple``. Returns ``[(rows, length), ...]``.
