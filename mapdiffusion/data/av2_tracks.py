@@ -140,6 +140,9 @@ def _read_table(path: Path, columns: dict[str, str]) -> dict[str, np.ndarray]:
     reader = require("pyarrow.parquet" if path.suffix == ".parquet" else "pyarrow.feather", "data")
     try:
         table = reader.read_table(path)
+        # buffers checked against each other (offsets in bounds, UTF-8): a corrupt file that
+        # still parses would otherwise crash the process when a column is converted
+        table.validate(full=True)
         names = table.column_names  # decoded here: a corrupt name fails here
     except FileNotFoundError:
         raise

@@ -55,9 +55,10 @@ _UNREADABLE = (
     NotImplementedError,
     struct.error,
     OverflowError,
+    RuntimeError,
 )
 """What ``np.load`` raises on bytes that are not an npz of plain arrays (a truncated or corrupt zip,
-a bad ``.npy`` header, pickled objects)."""
+one whose flags claim encryption (``RuntimeError``), a bad ``.npy`` header, pickled objects)."""
 
 
 def cache_key(ref: SceneRef, config: PatchConfig, sampler: PoseSampler) -> str:

@@ -20,7 +20,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mapdiffusion.data import MapPatch, Scene
+from mapdiffusion.data import DataFormatError, MapPatch, Scene
 from mapdiffusion.data.av2 import read_av2_forecasting_scenario, read_av2_sensor_log
 from mapdiffusion.data.cache import load_patches, save_patches
 
@@ -303,3 +303,14 @@ def test_cache_edited(valid, data):
 def test_cache_empty(valid):
     save_patches(valid["work"] / "empty.npz", [])
     _cache(valid, (valid["work"] / "empty.npz").read_bytes())
+
+
+def test_cache_whose_zip_claims_encryption(valid):
+    """A flipped flag bit makes zipfile ask for a password (RuntimeError): refused, not raised."""
+    raw = bytearray(_npz(valid["arrays"]))
+    central = raw.find(b"PK\x01\x02")
+    raw[central + 8] |= 1  # general purpose flag, bit 0: encrypted
+    path = valid["work"] / "encrypted.npz"
+    path.write_bytes(bytes(raw))
+    with pytest.raises(DataFormatError, match="encrypted"):
+        load_patches(path)
