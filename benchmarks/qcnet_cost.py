@@ -50,6 +50,7 @@ import torch
 from torch_geometric.data import Batch, HeteroData
 
 from mapdiffusion.adapters.qcnet import STAGES, default_diffusion, with_ground_truth, wrap_map_encoder
+from mapdiffusion.adapters.qcnet_stages import DEFAULT_DENOISERS
 from mapdiffusion.models import QCNetMapEncoder
 from mapdiffusion.models.map_heterodata import map_to_heterodata
 
@@ -339,11 +340,15 @@ def run_cost(args, maps: list[tuple[str, HeteroData]]) -> dict:
 
 # --------------------------------------------------------------------------- quality
 
-MAP_REFINERS = {"old": ("transformer", 64, 2), "new": ("unet1d", 16, 1)}
+_OLD = OLD_DEFAULTS["cart"]
+_NEW = DEFAULT_DENOISERS["cart"]
+MAP_REFINERS = {
+    "old": (_OLD["core"], _OLD["hidden_dim"], _OLD["depth"]),
+    "new": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"]),
+}
 """The map benchmark's refiner (``mapdiffusion.bench.map_bench``: Cartesian codec, 4 heads) as the
 cart stage's old and new default denoiser: (core, hidden, depth)."""
 
-MAP_COLUMNS = ("l2_m", "chamfer_m", "heading_deg")
 PREDICT_COLUMNS = ("minADE", "minFDE", "MR")
 
 
@@ -435,7 +440,12 @@ def run_predict_quality(
     stages = ("pt2pl", "cart", "pl2pl", "all")
     runs = {
         "old": (
-            replace(base.train, refiner_hidden_dim=64, refiner_depth=2, refiner_heads=4),
+            replace(
+                base.train,
+                refiner_hidden_dim=_OLD["hidden_dim"],
+                refiner_depth=_OLD["depth"],
+                refiner_heads=_OLD["num_heads"],
+            ),
             [pm.Variant("qcnet", "online"), pm.Variant("qcnet", "gt")]
             + [pm.Variant("qcnet", "online+diffusion", s, "transformer") for s in stages],
         ),

@@ -470,7 +470,8 @@ class MapDiffusion(nn.Module):
             hold = check_mask("refine_elements", refine_elements, shape, "(B, N)", device) & element_mask
         if x.shape[1] == 0:
             return RefineOutput(online.clone(), self.truncation.inference_timesteps(num_steps))
-        masks = (element_mask, point_mask, cond, cond_mask, element_class)
+        ctx = self._context(context_polylines, context_mask, x.shape[0])
+        masks = (element_mask, point_mask, cond, cond_mask, element_class, *ctx)
         if (
             self.trust is None
             and hold is None
@@ -478,9 +479,8 @@ class MapDiffusion(nn.Module):
             and eta == 0
             and sparse.is_sparse(point_mask)
         ):
-            ctx = self._context(context_polylines, context_mask, x.shape[0])
             refined, timesteps = sparse.refine_valid_points(
-                self, online, x, (*masks, *ctx), num_steps, start, generator
+                self, online, x, masks, num_steps, start, generator
             )
             return RefineOutput(refined, timesteps)
         z = self.codec.encode(x)
@@ -488,8 +488,6 @@ class MapDiffusion(nn.Module):
         if start == "noised":
             eps = torch.randn(z.shape, generator=generator, dtype=z.dtype).to(z.device)
             x_start = z + self.noise_scale() * eps
-        ctx = self._context(context_polylines, context_mask, x.shape[0])
-        masks = (*masks, *ctx)
         first = trust = spread = choice = None
         if self.trust is not None:
             x0, logits, log_spread = self._judge(z, masks)
