@@ -42,9 +42,12 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=3e-3)
     parser.add_argument("--ema", type=float, default=0.0)
     parser.add_argument("--mirror", action="store_true")
+    parser.add_argument("--decoder", choices=("regress", "targets"), default="regress")
     parser.add_argument("--seeds", default="0", help="comma-separated")
     parser.add_argument("--maps", default="none,gt,online", help="comma-separated, of none, gt, online")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (two 1-thread runs share 2 cores)")
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
     logging.basicConfig(level=logging.WARNING)
     cfg = pb.PredictBenchConfig()
     refs = discover_scenes(args.data)
@@ -66,6 +69,7 @@ def main() -> None:
         hidden_dim=args.hidden,
         ema=args.ema,
         mirror=args.mirror,
+        decoder=args.decoder,
     )
     print(settings)
     results: dict[str, list[dict]] = {}
@@ -88,5 +92,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    torch.set_num_threads(2)
     main()

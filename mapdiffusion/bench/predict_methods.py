@@ -121,6 +121,8 @@ class TrainSettings:
             three sizes unused (VectorNet keeps ``"bench"``).
         diffusion_weight: weight of the diffusion loss next to the host loss.
         pl2pl_radius: the QCNet-style host's polygon-to-polygon radius (m).
+        decoder: the QCNet-style host's decoder, ``"regress"`` or ``"targets"``
+            (:class:`~mapdiffusion.models.qcnet_predictor.QCNetPredictorConfig`).
         ema: decay of an exponential moving average of the weights, evaluated in their place
             (0: the last weights).
         mirror: train on each batch mirrored left-right with probability 1/2 (y, headings and the
@@ -137,6 +139,7 @@ class TrainSettings:
     refiner_sizes: str = "bench"
     diffusion_weight: float = 10.0
     pl2pl_radius: float = 15.0
+    decoder: str = "regress"
     ema: float = 0.0
     mirror: bool = False
 
@@ -160,6 +163,12 @@ class Trained(nn.Module):
         if self.variant.predictor == "qcnet":
             return qcnet_inputs(pset, idx, self.variant.source), None
         return vectornet_inputs(pset, idx, self.variant.source)
+
+    def auxiliary_loss(self, prediction, future: torch.Tensor, future_mask: torch.Tensor) -> torch.Tensor:
+        """The host's loss beside the winner-takes-all loss (the target decoder's; else zero)."""
+        if self.variant.predictor == "qcnet":
+            return self.host.auxiliary_loss(prediction, future, future_mask)
+        return torch.zeros(())
 
     def predict(self, inputs: dict):
         if self.variant.predictor == "vectornet" and self.refiner is not None:
@@ -195,6 +204,7 @@ def build(variant: Variant, pset: PredictionSet, settings: TrainSettings, seed: 
                 future_steps=fut,
                 hidden_dim=settings.hidden_dim,
                 pl2pl_radius=settings.pl2pl_radius,
+                decoder=settings.decoder,
             )
         )
         refiner = None
@@ -263,7 +273,8 @@ def train(
         inputs, gt_rows = model.inputs(batch_set, idx)
         fut = torch.as_tensor(s.future[idx])
         fmask = torch.as_tensor(s.future_mask[idx])
-        host = trajectory_loss(model.predict(inputs), fut, fmask).total
+        prediction = model.predict(inputs)
+        host = trajectory_loss(prediction, fut, fmask).total + model.auxiliary_loss(prediction, fut, fmask)
         diff = model.diffusion_loss(inputs, gt_rows, gen)
         loss = host + settings.diffusion_weight * model.variant.diffusion_weight_scale * diff
         opt.zero_grad(set_to_none=True)

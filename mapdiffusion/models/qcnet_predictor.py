@@ -12,12 +12,17 @@ computes between every pair of frames reduce to encodings relative to the agent.
   embedding; temporal self-attention; then agent-to-map attention (a2m) over the scene's
   polygons with the polygon's pose relative to the agent, ``[distance, angle, Δheading]``, as
   the edge embedding (QCNet's relative encoding);
-* decoder: ``K`` mode queries (agent feature + mode embedding) attend to the polygons (pl2m,
-  same edge embedding), to the history tokens (t2m) and to each other (m2m), then an MLP
-  regresses each mode's ``F`` future positions (as cumulative displacements) and a confidence.
+* decoder, ``"regress"``: ``K`` mode queries (agent feature + mode embedding) attend to the
+  polygons (pl2m, same edge embedding), to the history tokens (t2m) and to each other (m2m), then
+  an MLP regresses each mode's ``F`` future positions (as cumulative displacements) and a
+  confidence;
+* decoder, ``"targets"``: :class:`~mapdiffusion.models.target_decoder.TargetDecoder` scores
+  candidate end points on the map's centrelines and on a fixed grid, and completes a path to each
+  of the ``K`` best (TNT), so the map decides where the modes end.
 
 Trained with :func:`~mapdiffusion.models.vectornet_predictor.trajectory_loss` (winner-takes-all
-Huber + confidence cross-entropy), the same loss as :class:`VectorNetPredictor`.
+Huber + confidence cross-entropy), the same loss as :class:`VectorNetPredictor`, plus
+:meth:`QCNetPredictor.auxiliary_loss` (zero for ``"regress"``).
 """
 
 from __future__ import annotations
@@ -33,8 +38,12 @@ from mapdiffusion.models.angles import wrap_angle
 from mapdiffusion.models.attention_layer import AttentionLayer
 from mapdiffusion.models.fourier_embedding import FourierEmbedding
 from mapdiffusion.models.qcnet_map_encoder import QCNetMapEncoder
+from mapdiffusion.models.target_decoder import TargetDecoder, TargetPrediction
 from mapdiffusion.models.vectornet_predictor import TrajectoryPrediction
 from mapdiffusion.models.weight_init import weight_init
+
+
+DECODERS = ("regress", "targets")
 
 
 @dataclass(frozen=True)
@@ -54,6 +63,9 @@ class QCNetPredictorConfig:
         a2m_radius: polygons farther than this from the agent are not attended to (m).
         dataset: the map vocabulary (``"argoverse_v2"`` or ``"nuscenes"``).
         dropout: attention dropout.
+        decoder: ``"regress"`` (mode queries regress the paths) or ``"targets"`` (map-anchored
+            end points, :class:`~mapdiffusion.models.target_decoder.TargetDecoder`).
+        nms_radius: with ``"targets"``, kept end points are at least this far apart (m).
     """
 
     history_steps: int = 20
@@ -68,8 +80,12 @@ class QCNetPredictorConfig:
     a2m_radius: float = 50.0
     dataset: str = "argoverse_v2"
     dropout: float = 0.0
+    decoder: str = "regress"
+    nms_radius: float = 2.0
 
     def __post_init__(self) -> None:
+        if self.decoder not in DECODERS:
+            raise ValueError(f"decoder must be one of {DECODERS}, got {self.decoder!r}")
         for name in ("history_steps", "future_steps", "num_modes", "num_map_layers", "num_dec_layers"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -116,6 +132,13 @@ class QCNetPredictor(nn.Module):
         )
         self.r_a2m_emb = FourierEmbedding(3, h, config.num_freq_bands)
         self.a2m = AttentionLayer(h, heads, h // heads, config.dropout, bipartite=True, has_pos_emb=True)
+        if config.decoder == "targets":
+            self.targets = TargetDecoder(
+                h, config.future_steps, config.num_modes, config.num_freq_bands, nms_radius=config.nms_radius
+            )
+            for module in (self.step_emb, self.a2m):
+                module.apply(weight_init)
+            return
         self.mode_emb = nn.Embedding(config.num_modes, h)
         self.pl2m = nn.ModuleList(
             AttentionLayer(h, heads, h // heads, config.dropout, bipartite=True, has_pos_emb=True)
@@ -214,6 +237,8 @@ class QCNetPredictor(nn.Module):
         )
         r = self.r_a2m_emb(continuous_inputs=r, categorical_embs=None)
         x_agent = self.a2m((x_pl, x_agent), r, torch.stack([src, scene_pl[src]]))
+        if cfg.decoder == "targets":
+            return self.targets(x_agent, map_data, x_pl, history, history_mask)
 
         # decoder: K mode queries per scene
         k = cfg.num_modes
@@ -232,3 +257,17 @@ class QCNetPredictor(nn.Module):
         trajectories = steps_out.cumsum(dim=2)
         logits = rearrange(self.to_logit(queries), "(b k) 1 -> b k", k=k)
         return TrajectoryPrediction(trajectories, logits)
+
+    def auxiliary_loss(
+        self, prediction: TrajectoryPrediction, future: torch.Tensor, future_mask: torch.Tensor
+    ) -> torch.Tensor:
+        """The decoder's loss beside the winner-takes-all loss: TNT's candidate, offset and
+        completion terms for ``"targets"`` (:meth:`TargetDecoder.auxiliary_loss`), zero for
+        ``"regress"``.
+
+        Shapes:
+            future ``(B, F, 2)`` m, future_mask ``(B, F)``.
+        """
+        if isinstance(prediction, TargetPrediction):
+            return self.targets.auxiliary_loss(prediction, future, future_mask)
+        return prediction.trajectories.new_zeros(())
