@@ -45,7 +45,9 @@ def main() -> None:
     parser.add_argument("--decoder", choices=("regress", "targets"), default="regress")
     parser.add_argument("--seeds", default="0", help="comma-separated")
     parser.add_argument("--maps", default="none,gt,online", help="comma-separated, of none, gt, online")
-    parser.add_argument("--threads", type=int, default=2, help="torch threads (two 1-thread runs share 2 cores)")
+    parser.add_argument(
+        "--threads", type=int, default=2, help="torch threads (two 1-thread runs share 2 cores)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     logging.basicConfig(level=logging.WARNING)

@@ -33,6 +33,7 @@ from mapdiffusion.bench.predict_data import (
     qcnet_inputs,
     vectornet_inputs,
 )
+from mapdiffusion.data.schema import ElementClass
 from mapdiffusion.evaluation.prediction_metrics import prediction_metrics
 
 log = logging.getLogger(__name__)
@@ -121,8 +122,9 @@ class TrainSettings:
             three sizes unused (VectorNet keeps ``"bench"``).
         diffusion_weight: weight of the diffusion loss next to the host loss.
         pl2pl_radius: the QCNet-style host's polygon-to-polygon radius (m).
-        decoder: the QCNet-style host's decoder, ``"regress"`` or ``"targets"``
-            (:class:`~mapdiffusion.models.qcnet_predictor.QCNetPredictorConfig`).
+        decoder: the host's decoder, ``"regress"`` or ``"targets"`` (map-anchored end points,
+            :mod:`mapdiffusion.models.target_decoder`; VectorNet's candidates are its centreline
+            rows).
         ema: decay of an exponential moving average of the weights, evaluated in their place
             (0: the last weights).
         mirror: train on each batch mirrored left-right with probability 1/2 (y, headings and the
@@ -164,11 +166,13 @@ class Trained(nn.Module):
             return qcnet_inputs(pset, idx, self.variant.source), None
         return vectornet_inputs(pset, idx, self.variant.source)
 
-    def auxiliary_loss(self, prediction, future: torch.Tensor, future_mask: torch.Tensor) -> torch.Tensor:
+    def auxiliary_loss(
+        self, inputs: dict, prediction, future: torch.Tensor, future_mask: torch.Tensor
+    ) -> torch.Tensor:
         """The host's loss beside the winner-takes-all loss (the target decoder's; else zero)."""
         if self.variant.predictor == "qcnet":
             return self.host.auxiliary_loss(prediction, future, future_mask)
-        return torch.zeros(())
+        return self.host.auxiliary_loss(prediction, future, future_mask, inputs["origin"], inputs["heading"])
 
     def predict(self, inputs: dict):
         if self.variant.predictor == "vectornet" and self.refiner is not None:
@@ -233,6 +237,8 @@ def build(variant: Variant, pset: PredictionSet, settings: TrainSettings, seed: 
             future_steps=fut,
             num_modes=6,
             hidden_dim=settings.hidden_dim,
+            decoder=settings.decoder,
+            centreline_column=4 + int(ElementClass.CENTERLINE) if settings.decoder == "targets" else None,
         )
     )
     refiner = None
@@ -274,7 +280,9 @@ def train(
         fut = torch.as_tensor(s.future[idx])
         fmask = torch.as_tensor(s.future_mask[idx])
         prediction = model.predict(inputs)
-        host = trajectory_loss(prediction, fut, fmask).total + model.auxiliary_loss(prediction, fut, fmask)
+        host = trajectory_loss(prediction, fut, fmask).total + model.auxiliary_loss(
+            inputs, prediction, fut, fmask
+        )
         diff = model.diffusion_loss(inputs, gt_rows, gen)
         loss = host + settings.diffusion_weight * model.variant.diffusion_weight_scale * diff
         opt.zero_grad(set_to_none=True)

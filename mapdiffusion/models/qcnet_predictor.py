@@ -38,10 +38,9 @@ from mapdiffusion.models.angles import wrap_angle
 from mapdiffusion.models.attention_layer import AttentionLayer
 from mapdiffusion.models.fourier_embedding import FourierEmbedding
 from mapdiffusion.models.qcnet_map_encoder import QCNetMapEncoder
-from mapdiffusion.models.target_decoder import TargetDecoder, TargetPrediction
+from mapdiffusion.models.target_decoder import TargetDecoder, TargetPrediction, centreline_candidates
 from mapdiffusion.models.vectornet_predictor import TrajectoryPrediction
 from mapdiffusion.models.weight_init import weight_init
-
 
 DECODERS = ("regress", "targets")
 
@@ -238,7 +237,10 @@ class QCNetPredictor(nn.Module):
         r = self.r_a2m_emb(continuous_inputs=r, categorical_embs=None)
         x_agent = self.a2m((x_pl, x_agent), r, torch.stack([src, scene_pl[src]]))
         if cfg.decoder == "targets":
-            return self.targets(x_agent, map_data, x_pl, history, history_mask)
+            on_map = centreline_candidates(map_data, x_pl, -self.targets.min_reach)
+            both = history_mask[:, -1] & history_mask[:, -2]
+            last_step = (history[:, -1] - history[:, -2]).masked_fill(~both[:, None], 0.0)
+            return self.targets(x_agent, on_map, last_step)
 
         # decoder: K mode queries per scene
         k = cfg.num_modes

@@ -3,11 +3,12 @@
 TNT (Zhao et al., 2020) made a predictor read its map by choosing *where* to go among points of
 the map: a future that ends on a lane ends near one of its centreline points. Per scene:
 
-1. candidates ``c``: the start and middle of every centreline segment of the map graph
-   (``map_point.type == CENTERLINE``) that starts ahead of ``-min_reach`` along the heading, each with its lane's heading and its polygon's encoder
-   feature, and a fixed polar grid in the agent's frame (radii scaled by the distance the agent
-   would cover at its current speed, angles over ±90°), present with and without a map, so a
-   scene with an empty map still has targets;
+1. candidates ``c``: points on the map's lane centrelines ahead of the agent, each with its
+   lane's heading and a feature of its element (:func:`centreline_candidates` for a QCNet map
+   graph, :func:`vector_candidates` for vector rows: the start and middle of every segment), and
+   a fixed polar grid in the agent's frame (radii scaled by the distance the agent would cover at
+   its current speed, angles over ±90°), present with and without a map, so a scene with an
+   empty map still has targets;
 2. every candidate gets a logit and an offset ``δ`` from ``[agent feature, candidate feature]``;
    its target is ``c + δ``;
 3. the ``K`` best targets, greedily kept at least ``nms_radius`` apart, become the modes; a
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -57,8 +59,78 @@ class TargetPrediction(TrajectoryPrediction):
     candidate_offsets: torch.Tensor | None = None
 
 
+class Candidates(NamedTuple):
+    """Candidate end points, flat over the batch.
+
+    Attributes:
+        position: ``(C, 2)`` m, in each scene's agent frame.
+        heading: ``(C,)`` rad, the lane's direction there.
+        feature: ``(C, H)`` a feature of the element each lies on (None for the grid).
+        scene: ``(C,)`` the scene of each.
+    """
+
+    position: torch.Tensor
+    heading: torch.Tensor
+    feature: torch.Tensor | None
+    scene: torch.Tensor
+
+
+def centreline_candidates(map_data, x_pl: torch.Tensor, min_x: float) -> Candidates:
+    """The centreline candidates of a QCNet map graph: the start and middle of every segment
+    (``map_point.type == CENTERLINE``) starting ahead of ``min_x`` (m) along the heading, with
+    its polygon's encoder feature.
+
+    Shapes:
+        x_pl ``(N_pl, H)``; the graph's ``map_point`` fields as
+        :class:`~mapdiffusion.models.QCNetMapEncoder` reads them.
+    """
+    pt = map_data["map_point"]
+    device = x_pl.device
+    ahead = pt["position"][:, 0] > min_x
+    lane = torch.nonzero((pt["type"].long() == int(PointType.CENTERLINE)) & ahead).squeeze(-1)
+    src, dst = map_data[PT2PL]["edge_index"]
+    polygon = torch.zeros(pt["position"].shape[0], dtype=torch.long, device=device)
+    polygon[src] = dst
+    start = pt["position"][lane, :2]
+    heading = pt["orientation"][lane]
+    vec = pt["magnitude"][lane, None] * torch.stack([heading.cos(), heading.sin()], -1)
+    frac = torch.tensor(SEGMENT_FRACTIONS, dtype=start.dtype, device=device)
+    f = len(frac)
+    scene = pt["batch"][lane] if "batch" in pt else torch.zeros(len(lane), dtype=torch.long, device=device)
+    return Candidates(
+        rearrange(start[:, None] + frac[:, None] * vec[:, None], "l f c -> (l f) c"),
+        repeat(heading, "l -> (l f)", f=f),
+        repeat(x_pl[polygon[lane]], "l h -> (l f) h", f=f),
+        repeat(scene, "l -> (l f)", f=f),
+    )
+
+
+def vector_candidates(
+    rows: torch.Tensor, row_feature: torch.Tensor, row_scene: torch.Tensor, lane: torch.Tensor, min_x: float
+) -> Candidates:
+    """The candidates of vector rows ``[x_s, y_s, x_e, y_e, ...]`` (m, the agent frame): the start
+    and middle of every row where ``lane`` is True that starts ahead of ``min_x`` (m).
+
+    Shapes:
+        rows ``(V, >=4)``, row_feature ``(V, H)`` (e.g. the feature of the row's polyline),
+        row_scene ``(V,)``, lane ``(V,)`` bool.
+    """
+    keep = torch.nonzero(lane & (rows[:, 0] > min_x)).squeeze(-1)
+    start, vec = rows[keep, 0:2], rows[keep, 2:4] - rows[keep, 0:2]
+    frac = torch.tensor(SEGMENT_FRACTIONS, dtype=rows.dtype, device=rows.device)
+    f = len(frac)
+    return Candidates(
+        rearrange(start[:, None] + frac[:, None] * vec[:, None], "l f c -> (l f) c"),
+        repeat(torch.atan2(vec[:, 1], vec[:, 0]), "l -> (l f)", f=f),
+        repeat(row_feature[keep], "l h -> (l f) h", f=f),
+        repeat(row_scene[keep], "l -> (l f)", f=f),
+    )
+
+
 def _mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(in_dim, hidden), nn.LayerNorm(hidden), nn.ReLU(), nn.Linear(hidden, out_dim))
+    return nn.Sequential(
+        nn.Linear(in_dim, hidden), nn.LayerNorm(hidden), nn.ReLU(), nn.Linear(hidden, out_dim)
+    )
 
 
 def _pad_by_scene(values: torch.Tensor, scene: torch.Tensor, b: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -80,7 +152,7 @@ class TargetDecoder(nn.Module):
     """Score map and grid candidates, keep the ``K`` best targets, complete a path to each.
 
     Args:
-        hidden_dim: feature width ``H`` (the agent and polygon features).
+        hidden_dim: feature width ``H`` of the candidates' element features.
         future_steps: ``F`` future positions per mode.
         num_modes: ``K``.
         num_freq_bands: Fourier frequencies per continuous input.
@@ -88,6 +160,7 @@ class TargetDecoder(nn.Module):
             times the constant-speed distance (at least ``min_reach`` m), ``grid_angles`` angles
             over [-90°, 90°].
         nms_radius: kept targets are at least this far apart (m) while enough remain.
+        context_dim: width of the agent context (``hidden_dim`` when None).
     """
 
     def __init__(
@@ -101,6 +174,7 @@ class TargetDecoder(nn.Module):
         grid_reach: float = 1.6,
         min_reach: float = 2.0,
         nms_radius: float = 2.0,
+        context_dim: int | None = None,
     ) -> None:
         super().__init__()
         if grid_radii * grid_angles < num_modes:
@@ -108,7 +182,7 @@ class TargetDecoder(nn.Module):
                 f"the grid must hold at least num_modes={num_modes} targets, got "
                 f"grid_radii x grid_angles = {grid_radii} x {grid_angles}"
             )
-        h = hidden_dim
+        h, ctx = hidden_dim, context_dim or hidden_dim
         self.future_steps, self.num_modes, self.nms_radius = future_steps, num_modes, nms_radius
         self.min_reach = min_reach
         self.register_buffer("grid_radius", torch.linspace(0.0, grid_reach, grid_radii), persistent=False)
@@ -117,78 +191,66 @@ class TargetDecoder(nn.Module):
         )
         self.cand_emb = FourierEmbedding(3, h, num_freq_bands)
         self.kind_emb = nn.Embedding(2, h)  # 0: grid, 1: map
-        self.score = _mlp(2 * h, h, 3)
+        self.score = _mlp(ctx + h, h, 3)
         self.target_emb = FourierEmbedding(2, h, num_freq_bands)
-        self.complete = _mlp(2 * h, h, 2 * future_steps)
+        self.complete = _mlp(ctx + h, h, 2 * future_steps)
         for module in (self.kind_emb, self.score, self.complete):
             module.apply(weight_init)
 
-    def candidates(self, map_data, history: torch.Tensor, history_mask: torch.Tensor, x_pl: torch.Tensor):
-        """Candidate positions, headings, features and scenes (map candidates first, then the grid).
+    def grid(self, last_step: torch.Tensor) -> Candidates:
+        """The fixed polar grid of every scene (see the module docstring), in the agent's frame.
+
+        Args:
+            last_step: each agent's last observed displacement over one time step (m; zero
+                where unknown): the grid reaches ``grid_reach`` times ``F`` such steps.
 
         Shapes:
-            history ``(B, H + 1, 2)``, history_mask ``(B, H + 1)``, x_pl ``(N_pl, H)``. Returns
-            positions ``(C, 2)`` m, headings ``(C,)`` rad, polygon features ``(C, H)`` (zero for
-            the grid), kinds ``(C,)`` and scenes ``(C,)``.
+            last_step ``(B, 2)``. Returns ``B·R·A`` candidates.
         """
-        b = history.shape[0]
-        pt = map_data["map_point"]
-        ahead = pt["position"][:, 0] > -self.min_reach  # nothing behind the agent
-        lane = torch.nonzero((pt["type"].long() == int(PointType.CENTERLINE)) & ahead).squeeze(-1)
-        src, dst = map_data[PT2PL]["edge_index"]
-        polygon = torch.zeros(pt["position"].shape[0], dtype=torch.long, device=history.device)
-        polygon[src] = dst
-        start = pt["position"][lane, :2].to(history.dtype)
-        heading = pt["orientation"][lane].to(history.dtype)
-        vec = pt["magnitude"][lane, None].to(history.dtype) * torch.stack([heading.cos(), heading.sin()], -1)
-        frac = torch.tensor(SEGMENT_FRACTIONS, dtype=history.dtype, device=history.device)
-        map_pos = rearrange(start[:, None] + frac[:, None] * vec[:, None], "l f c -> (l f) c")
-        map_heading = repeat(heading, "l -> (l f)", f=len(frac))
-        map_feat = repeat(x_pl[polygon[lane]], "l h -> (l f) h", f=len(frac))
-        map_scene = repeat(pt["batch"][lane], "l -> (l f)", f=len(frac)) if "batch" in pt else (
-            torch.zeros(len(map_heading), dtype=torch.long, device=history.device)
-        )
-
-        both = history_mask[:, -1] & history_mask[:, -2]
-        speed = (history[:, -1] - history[:, -2]).norm(dim=-1).masked_fill(~both, 0.0)
-        reach = (speed * self.future_steps).clamp(min=self.min_reach)  # (B,) m
+        b = last_step.shape[0]
+        reach = (last_step.norm(dim=-1) * self.future_steps).clamp(min=self.min_reach)  # (B,) m
         radius = reach[:, None, None] * self.grid_radius[None, :, None]
         angle = self.grid_angle[None, None, :]
         grid = torch.stack([radius * angle.cos(), radius * angle.sin()], -1)  # (B, R, A, 2)
-        grid_pos = rearrange(grid, "b r a c -> (b r a) c")
-        grid_heading = repeat(self.grid_angle, "a -> (b r a)", b=b, r=len(self.grid_radius))
-        grid_scene = repeat(torch.arange(b, device=history.device), "b -> (b n)", n=grid.shape[1] * grid.shape[2])
-        return (
-            torch.cat([map_pos, grid_pos]),
-            torch.cat([map_heading, grid_heading]),
-            torch.cat([map_feat, x_pl.new_zeros(len(grid_pos), x_pl.shape[-1])]),
-            torch.cat([torch.ones_like(map_scene), torch.zeros_like(grid_scene)]),
-            torch.cat([map_scene.long(), grid_scene]),
+        n = grid.shape[1] * grid.shape[2]
+        return Candidates(
+            rearrange(grid, "b r a c -> (b r a) c"),
+            repeat(self.grid_angle, "a -> (b r a)", b=b, r=len(self.grid_radius)),
+            None,
+            repeat(torch.arange(b, device=last_step.device), "b -> (b n)", n=n),
         )
 
     def forward(
         self,
         context: torch.Tensor,
-        map_data,
-        x_pl: torch.Tensor,
-        history: torch.Tensor,
-        history_mask: torch.Tensor,
+        on_map: Candidates,
+        last_step: torch.Tensor,
     ) -> TargetPrediction:
         """Decode ``K`` modes per scene.
 
         Args:
             context: agent features (after agent-to-map attention).
-            map_data: the scenes' QCNet map graph (a ``Batch``), in each agent's frame.
-            x_pl: polygon features of the map encoder.
-            history, history_mask: the agent's past positions (m) and where they are observed.
+            on_map: the map's candidates (e.g. :func:`centreline_candidates`), in each agent's
+                frame; may be empty.
+            last_step: each agent's last observed displacement over one time step (m), which
+                scales the grid (:meth:`grid`).
 
         Shapes:
-            context ``(B, H)``, x_pl ``(N_pl, H)``. Returns trajectories ``(B, K, F, 2)``.
+            context ``(B, H)``, last_step ``(B, 2)``. Returns trajectories ``(B, K, F, 2)`` and logits ``(B, K)``.
         """
         b = context.shape[0]
-        pos, heading, feat, kind, scene = self.candidates(map_data, history, history_mask, x_pl)
+        grid = self.grid(last_step)
+        pos = torch.cat([on_map.position.to(last_step.dtype), grid.position])
+        heading = torch.cat([on_map.heading.to(last_step.dtype), grid.heading])
+        feat = torch.cat(
+            [on_map.feature, on_map.feature.new_zeros(len(grid.scene), on_map.feature.shape[-1])]
+        )
+        scene = torch.cat([on_map.scene.long(), grid.scene])
+        kind = torch.cat([torch.ones_like(on_map.scene), torch.zeros_like(grid.scene)]).long()
         emb = self.cand_emb(
-            continuous_inputs=torch.stack([pos.norm(dim=-1), torch.atan2(pos[:, 1], pos[:, 0]), wrap_angle(heading)], -1),
+            continuous_inputs=torch.stack(
+                [pos.norm(dim=-1), torch.atan2(pos[:, 1], pos[:, 0]), wrap_angle(heading)], -1
+            ),
             categorical_embs=[self.kind_emb(kind), feat],
         )
         out = self.score(torch.cat([context[scene], emb], -1))
@@ -250,7 +312,11 @@ class TargetDecoder(nn.Module):
         ok = future_mask.any(-1)
         last = (future_mask * torch.arange(f, device=future.device)).argmax(-1)
         end = future[torch.arange(b, device=future.device), last]  # (B, 2)
-        dist = (prediction.candidates - end[:, None]).norm(dim=-1).masked_fill(~prediction.candidate_mask, math.inf)
+        dist = (
+            (prediction.candidates - end[:, None])
+            .norm(dim=-1)
+            .masked_fill(~prediction.candidate_mask, math.inf)
+        )
         label = dist.argmin(-1)
         ce = F.cross_entropy(prediction.candidate_logits, label, reduction="none")
         arange = torch.arange(b, device=future.device)

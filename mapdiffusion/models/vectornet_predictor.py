@@ -13,6 +13,7 @@ Everything happens in each scene's own frame (origin and heading of the target a
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import asdict, dataclass
 
 import torch
@@ -45,6 +46,12 @@ class VectorNetPredictorConfig:
         num_global_layers: global attention layers.
         num_heads: global attention heads.
         coord_scale: length (m) mapped to 1 inside the network.
+        decoder: ``"regress"`` (an MLP regresses the ``K`` paths) or ``"targets"`` (map-anchored
+            end points, :class:`~mapdiffusion.models.target_decoder.TargetDecoder`, on the map
+            rows marked by ``centreline_column``).
+        centreline_column: with ``"targets"``, the map-row attribute column (an index into the
+            row, ``>= 4``) that is above 0.5 on lane-centreline rows, e.g. a class one-hot's.
+        nms_radius: with ``"targets"``, kept end points are at least this far apart (m).
     """
 
     map_vector_dim: int
@@ -56,8 +63,21 @@ class VectorNetPredictorConfig:
     num_global_layers: int = 1
     num_heads: int = 1
     coord_scale: float = 10.0
+    decoder: str = "regress"
+    centreline_column: int | None = None
+    nms_radius: float = 2.0
 
     def __post_init__(self) -> None:
+        if self.decoder not in ("regress", "targets"):
+            raise ValueError(f"decoder must be one of ('regress', 'targets'), got {self.decoder!r}")
+        if self.decoder == "targets" and not (
+            self.centreline_column is not None
+            and COORD_DIMS <= self.centreline_column < self.map_vector_dim - 1
+        ):
+            raise ValueError(
+                "decoder 'targets' needs centreline_column, an attribute column of the map rows in "
+                f"[{COORD_DIMS}, {self.map_vector_dim - 1}), got {self.centreline_column}"
+            )
         for name in ("map_vector_dim", "agent_vector_dim"):
             if getattr(self, name) < COORD_DIMS + 1:
                 raise ValueError(
@@ -106,6 +126,13 @@ class VectorNetPredictor(nn.Module):
         self.map_subgraph = PolylineSubgraph(config.map_vector_dim - 1, h, config.num_subgraph_layers)
         self.agent_subgraph = PolylineSubgraph(config.agent_vector_dim - 1, h, config.num_subgraph_layers)
         self.global_graph = GlobalGraph(h, config.num_heads, config.num_global_layers)
+        if config.decoder == "targets":
+            from mapdiffusion.models.target_decoder import TargetDecoder
+
+            self.targets = TargetDecoder(
+                h, config.future_steps, config.num_modes, 4, nms_radius=config.nms_radius, context_dim=2 * h
+            )
+            return
         out = config.num_modes * (2 * config.future_steps + 1)
         self.decoder = nn.Sequential(nn.Linear(2 * h, h), nn.LayerNorm(h), nn.ReLU(), nn.Linear(h, out))
 
@@ -168,16 +195,72 @@ class VectorNetPredictor(nn.Module):
         agent_pl = self.agent_subgraph(agent_x, agent_index, agent_batch.numel())
         nodes = self.global_graph(torch.cat([map_pl, agent_pl]), torch.cat([map_batch, agent_batch]), b)
         target_row = map_batch.numel() + target
-        out = self.decoder(torch.cat([nodes[target_row], agent_pl[target]], dim=-1))
+        context = torch.cat([nodes[target_row], agent_pl[target]], dim=-1)
         k, t = cfg.num_modes, cfg.future_steps
-        traj = rearrange(out[:, : k * t * 2], "b (k t c) -> b k t c", k=k, c=2) * scale
+        if cfg.decoder == "targets":
+            prediction = self._decode_targets(
+                context, map_x, map_index, map_batch, nodes, agent_x, agent_index, agent_batch.numel(), target
+            )
+            traj, logits = prediction.trajectories, prediction.logits
+        else:
+            out = self.decoder(context)
+            traj = rearrange(out[:, : k * t * 2], "b (k t c) -> b k t c", k=k, c=2) * scale
+            logits = out[:, k * t * 2 :]
         if heading is not None:  # back from the scene frame: rotate by +heading
             cos, sin = heading.cos()[:, None, None], heading.sin()[:, None, None]
             x, y = traj[..., 0], traj[..., 1]
             traj = torch.stack([cos * x - sin * y, sin * x + cos * y], dim=-1)
         if origin is not None:
             traj = traj + origin[:, None, None, :]
-        return TrajectoryPrediction(traj, out[:, k * t * 2 :])
+        if cfg.decoder == "targets":
+            return dataclasses.replace(prediction, trajectories=traj)
+        return TrajectoryPrediction(traj, logits)
+
+    def _decode_targets(
+        self, context, map_x, map_index, map_batch, nodes, agent_x, agent_index, num_agents, target
+    ):
+        """The target decoder in the scene frame (m): candidates on the centreline rows."""
+        from mapdiffusion.models.target_decoder import vector_candidates
+
+        scale = self.config.coord_scale
+        rows = torch.cat([map_x[:, :4] * scale, map_x[:, 4:]], -1)
+        lane = map_x[:, self.config.centreline_column] > 0.5
+        on_map = vector_candidates(
+            rows, nodes[map_index], map_batch[map_index], lane, -self.targets.min_reach
+        )
+        # each target's last history vector: the highest row of its polyline
+        last = torch.full((num_agents,), -1, device=agent_index.device)
+        last = last.scatter_reduce(
+            0, agent_index, torch.arange(len(agent_index), device=agent_index.device), "amax"
+        )
+        step = agent_x[last[target].clamp(min=0)]
+        last_step = ((step[:, 2:4] - step[:, 0:2]) * scale).masked_fill((last[target] < 0)[:, None], 0.0)
+        return self.targets(context, on_map, last_step)
+
+    def auxiliary_loss(
+        self,
+        prediction: TrajectoryPrediction,
+        future: torch.Tensor,
+        future_mask: torch.Tensor,
+        origin: torch.Tensor | None = None,
+        heading: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The target decoder's candidate, offset and completion losses
+        (:meth:`~mapdiffusion.models.target_decoder.TargetDecoder.auxiliary_loss`), with the
+        future taken into the scene frame of ``origin`` / ``heading``; zero for ``"regress"``.
+
+        Shapes:
+            future ``(B, F, 2)`` m (input frame), future_mask ``(B, F)``.
+        """
+        if self.config.decoder != "targets":
+            return prediction.trajectories.new_zeros(())
+        if origin is not None:
+            future = future - origin[:, None]
+        if heading is not None:
+            cos, sin = heading.cos()[:, None], heading.sin()[:, None]
+            x, y = future[..., 0], future[..., 1]
+            future = torch.stack([cos * x + sin * y, cos * y - sin * x], -1)
+        return self.targets.auxiliary_loss(prediction, future, future_mask)
 
 
 @dataclass(frozen=True)

@@ -167,3 +167,90 @@ def test_bad_decoder_names_the_choices():
         QCNetPredictorConfig(decoder="tnt")
     with pytest.raises(ValueError, match="num_modes"):
         TargetDecoder(8, 4, num_modes=7, num_freq_bands=2, grid_radii=2, grid_angles=3)
+
+
+# ---------------------------------------------------------------------- on VectorNet
+def _vectornet_inputs(origin, heading):
+    """Two scenes: a centreline and a divider, and an empty map; given in a world frame."""
+    from mapdiffusion.bench.predict_data import history_inputs, map_vectors
+
+    pts = torch.zeros(2, 2, 7, 2)
+    pts[:, 0] = torch.as_tensor(_lane(0.0, 4.0))
+    pts[:, 1] = torch.as_tensor(_lane(1.8))
+    rows, index, batch = map_vectors(
+        pts, torch.tensor([[True, True], [False, False]]), torch.tensor([[3, 0], [3, 0]])
+    )
+    t = torch.arange(-5, 1.0)
+    history = torch.stack([t, 0.1 * t], -1).expand(2, -1, -1).contiguous()
+    cos, sin = heading.cos()[:, None, None], heading.sin()[:, None, None]
+
+    def world(p, scene):  # agent frame -> world frame
+        c, s = cos[scene, 0], sin[scene, 0]
+        x, y = p[..., :1], p[..., 1:2]
+        return torch.cat([c * x - s * y, s * x + c * y], -1) + origin[scene]
+
+    rows = rows.clone()
+    scene = batch[index]
+    rows[:, 0:2], rows[:, 2:4] = world(rows[:, 0:2], scene), world(rows[:, 2:4], scene)
+    hist = world(history, torch.arange(2)[:, None])
+    return dict(
+        map_vectors=rows, map_polyline_index=index, map_polyline_batch=batch, **history_inputs(hist)
+    ), world
+
+
+def _vectornet():
+    from mapdiffusion.models.vectornet_predictor import VectorNetPredictor, VectorNetPredictorConfig
+
+    torch.manual_seed(0)
+    cfg = VectorNetPredictorConfig(
+        map_vector_dim=9,
+        agent_vector_dim=6,
+        future_steps=8,
+        num_modes=4,
+        hidden_dim=16,
+        decoder="targets",
+        centreline_column=7,
+    )
+    return VectorNetPredictor(cfg)
+
+
+def test_vectornet_targets_lie_on_its_centreline_rows_and_every_parameter_learns():
+    model = _vectornet()
+    zero = torch.zeros(2, 2)
+    inputs, _ = _vectornet_inputs(zero, torch.zeros(2))
+    out = model(**inputs, origin=zero, heading=torch.zeros(2))
+    assert out.candidate_mask.sum(1).tolist() == [6 * len(SEGMENT_FRACTIONS) + GRID, GRID]
+    future = torch.stack([torch.arange(1.0, 9.0), torch.zeros(8)], -1).expand(2, -1, -1)
+    mask = torch.ones(2, 8, dtype=torch.bool)
+    loss = trajectory_loss(out, future, mask).total + model.auxiliary_loss(
+        out, future, mask, zero, torch.zeros(2)
+    )
+    loss.backward()
+    assert not [n for n, p in model.named_parameters() if p.grad is None]
+    assert not hasattr(model, "decoder")
+
+
+def test_vectornet_targets_follow_the_scene_frame():
+    model = _vectornet().eval()
+    zero = torch.zeros(2, 2)
+    local, _ = _vectornet_inputs(zero, torch.zeros(2))
+    origin, heading = torch.tensor([[100.0, -40.0], [5.0, 7.0]]), torch.tensor([0.7, -2.0])
+    moved, world = _vectornet_inputs(origin, heading)
+    future = torch.stack([torch.arange(1.0, 9.0), torch.zeros(8)], -1).expand(2, -1, -1).contiguous()
+    mask = torch.ones(2, 8, dtype=torch.bool)
+    with torch.no_grad():
+        a = model(**local, origin=zero, heading=torch.zeros(2))
+        b = model(**moved, origin=origin, heading=heading)
+        loss_a = model.auxiliary_loss(a, future, mask, zero, torch.zeros(2))
+        loss_b = model.auxiliary_loss(b, world(future, torch.arange(2)[:, None]), mask, origin, heading)
+    assert torch.allclose(world(a.trajectories, torch.arange(2)[:, None, None]), b.trajectories, atol=1e-3)
+    assert torch.allclose(loss_a, loss_b, atol=1e-4)
+
+
+def test_vectornet_targets_need_the_centreline_column():
+    from mapdiffusion.models.vectornet_predictor import VectorNetPredictorConfig
+
+    with pytest.raises(ValueError, match="centreline_column"):
+        VectorNetPredictorConfig(map_vector_dim=9, agent_vector_dim=6, decoder="targets")
+    with pytest.raises(ValueError, match="centreline_column"):
+        VectorNetPredictorConfig(map_vector_dim=9, agent_vector_dim=6, decoder="targets", centreline_column=8)
