@@ -1,0 +1,30 @@
+"""The semantic raster BEV fusion stack of DiffSemanticFusion, as reference models.
+
+Names load lazily: a rasteriser, MobileNet-v2 (torchvision's layout) and the raster encoder.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "RasterConfig": "mapdiffusion.fusion.raster",
+    "Rasteriser": "mapdiffusion.fusion.raster",
+    "MobileNetV2": "mapdiffusion.fusion.mobilenet_v2",
+    "RasterEncoder": "mapdiffusion.fusion.mobilenet_v2",
+    "adapt_input_conv": "mapdiffusion.fusion.mobilenet_v2",
+    "load_pretrained": "mapdiffusion.fusion.mobilenet_v2",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'mapdiffusion.fusion' has no attribute {name!r}")
+    return getattr(importlib.import_module(_EXPORTS[name]), name)
+
+
+def __dir__() -> list[str]:
+    return __all__
