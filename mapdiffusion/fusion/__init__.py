@@ -1,6 +1,7 @@
 """The semantic raster BEV fusion stack of DiffSemanticFusion, as reference models.
 
-Names load lazily: a rasteriser, MobileNet-v2 (torchvision's layout) and the raster encoder.
+Names load lazily: a rasteriser, MobileNet-v2 (torchvision's layout) and the raster encoder, a
+heterogeneous scene graph and its HGT encoder, the graph → BEV scatter and the BEV fusion.
 """
 
 from __future__ import annotations
@@ -15,6 +16,12 @@ _EXPORTS = {
     "RasterEncoder": "mapdiffusion.fusion.mobilenet_v2",
     "adapt_input_conv": "mapdiffusion.fusion.mobilenet_v2",
     "load_pretrained": "mapdiffusion.fusion.mobilenet_v2",
+    "GraphConfig": "mapdiffusion.fusion.scene_graph",
+    "SceneGraphEncoder": "mapdiffusion.fusion.scene_graph",
+    "scene_graph": "mapdiffusion.fusion.scene_graph",
+    "batch_graphs": "mapdiffusion.fusion.scene_graph",
+    "scatter_to_bev": "mapdiffusion.fusion.scene_graph",
+    "BEVFusion": "mapdiffusion.fusion.bev_fusion",
 }
 
 __all__ = sorted(_EXPORTS)
