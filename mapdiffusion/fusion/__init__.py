@@ -18,7 +18,7 @@ _EXPORTS = {
     "load_pretrained": "mapdiffusion.fusion.mobilenet_v2",
     "GraphConfig": "mapdiffusion.fusion.scene_graph",
     "SceneGraphEncoder": "mapdiffusion.fusion.scene_graph",
-    "scene_graph": "mapdiffusion.fusion.scene_graph",
+    "build_scene_graph": "mapdiffusion.fusion.scene_graph",
     "batch_graphs": "mapdiffusion.fusion.scene_graph",
     "scatter_to_bev": "mapdiffusion.fusion.scene_graph",
     "BEVFusion": "mapdiffusion.fusion.bev_fusion",

@@ -83,7 +83,7 @@ def _pairs(mask: torch.Tensor) -> torch.Tensor:
     return torch.nonzero(mask).T.contiguous()
 
 
-def scene_graph(
+def build_scene_graph(
     map_points: torch.Tensor,
     map_classes: torch.Tensor,
     agents: torch.Tensor,
@@ -203,7 +203,7 @@ class SceneGraphEncoder(nn.Module):
         num_layers, num_heads: HGT layers and heads.
 
     Shapes:
-        a ``Batch`` of :func:`scene_graph` graphs in; ``{node type: (num nodes, hidden_dim)}`` out.
+        a ``Batch`` of :func:`build_scene_graph` graphs in; ``{node type: (num nodes, hidden_dim)}`` out.
     """
 
     def __init__(

@@ -11,8 +11,8 @@ from mapdiffusion.fusion.scene_graph import (
     EDGE_TYPES,
     SceneGraphEncoder,
     batch_graphs,
+    build_scene_graph,
     scatter_to_bev,
-    scene_graph,
 )
 
 P = 11
@@ -32,7 +32,7 @@ def _graph(shift=0.0, agents=None):
     pts, cls = _elements(shift)
     agents = torch.tensor([[0.0, 0.0], [10.0, 3.5], [50.0, 50.0]]) if agents is None else agents
     a = len(agents)
-    return scene_graph(
+    return build_scene_graph(
         pts,
         cls,
         agents,
@@ -60,7 +60,7 @@ def test_the_edges_of_a_hand_built_scene():
 
 
 def test_an_agent_against_the_lane_direction_is_not_on_it():
-    g = scene_graph(
+    g = build_scene_graph(
         _elements()[0],
         _elements()[1],
         torch.tensor([[5.0, 0.0]]),
@@ -78,7 +78,7 @@ def encoder():
 
 
 def test_every_parameter_gets_a_gradient_and_empty_maps_work(encoder):
-    empty = scene_graph(
+    empty = build_scene_graph(
         torch.zeros(0, P, 2),
         torch.zeros(0),
         torch.zeros(1, 2),
