@@ -1,7 +1,8 @@
 """The semantic raster BEV fusion stack of DiffSemanticFusion, as reference models.
 
 Names load lazily: a rasteriser, MobileNet-v2 (torchvision's layout) and the raster encoder, a
-heterogeneous scene graph and its HGT encoder, the graph → BEV scatter and the BEV fusion.
+heterogeneous scene graph and its HGT encoder, the graph → BEV scatter, the BEV fusion and the
+truncated-diffusion planner.
 """
 
 from __future__ import annotations
@@ -22,6 +23,10 @@ _EXPORTS = {
     "batch_graphs": "mapdiffusion.fusion.scene_graph",
     "scatter_to_bev": "mapdiffusion.fusion.scene_graph",
     "BEVFusion": "mapdiffusion.fusion.bev_fusion",
+    "PlannerConfig": "mapdiffusion.fusion.planner",
+    "PlanOutput": "mapdiffusion.fusion.planner",
+    "TruncatedDiffusionPlanner": "mapdiffusion.fusion.planner",
+    "kmeans_anchors": "mapdiffusion.fusion.planner",
 }
 
 __all__ = sorted(_EXPORTS)
