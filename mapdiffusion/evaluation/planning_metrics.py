@@ -1,0 +1,375 @@
+"""Planning metrics after NAVSIM's PDMS / EPDMS, on open-loop plans over real vector maps.
+
+The definitions and constants follow NAVSIM v2 (autonomousvision/navsim; the files are cited in
+``docs/research/navsim_metrics.md``): ``scoring/pdm_scorer.py`` (weights, thresholds),
+``scoring/pdm_comfort_metrics.py`` (comfort bounds) and ``scoring/pdm_scorer_utils.py``
+(collision types). What is simplified, and why:
+
+* **No simulation.** NAVSIM tracks the plan with an LQR controller on a kinematic bicycle; here
+  the plan's poses are linearly interpolated to 0.1 s and scored as they are (comfort on the
+  plan's own steps, see :func:`comfort`). Headings come from the direction of motion (the last
+  one is kept while stopped).
+* **Drivable area from the lane centrelines.** These maps have no drivable-area polygons: a
+  point is drivable when it lies within ``drivable_margin`` of a lane centreline (the union of
+  corridors around the lanes).
+* **Oncoming traffic** is an ego centre on no lane corridor whose direction agrees with the
+  ego's heading within 90° (NAVSIM: on no on-route lane polygon).
+* **Ego progress** is normalised by the logged future (NAVSIM: by the PDM-Closed planner's
+  progress), along the logged future's path.
+* **Lane keeping** measures the distance to the nearest lane centreline (NAVSIM: to the route
+  centreline), and no step is skipped as an intersection (the maps do not mark them).
+* **Collisions**: every agent is a vehicle, pedestrian or cyclist (score 0 when at fault); these
+  data have no static objects, so the 0.5 case does not arise. A *lateral* collision is at fault
+  when the ego is outside the drivable area or on no lane corridor that agrees with its heading
+  (NAVSIM: in multiple lanes or off the drivable area).
+* **Left out**: traffic-light compliance (the samples carry no light states; TLC = 1) and
+  extended comfort (it compares consecutive frames' plans; its weight is dropped, as NAVSIM does
+  for a frame without a neighbour). The human-penalty filter is not applied.
+
+``EPDMS = NC · DAC · DDC · TLC · (5·EP + 5·TTC + 2·LK + 2·HC) / 14``.
+
+Shapes: ``B`` scenes, ``F`` plan steps of ``dt`` s after now (the ego is at the origin now,
+heading along +x), ``A`` other agents, ``N`` lanes of ``P`` points.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+# NAVSIM v2 scoring/pdm_scorer.py, PDMScorerConfig
+WEIGHTS = {"ep": 5.0, "ttc": 5.0, "lk": 2.0, "hc": 2.0}  # ec (2) is left out
+DDC_HORIZON_S = 1.0  # driving_direction_horizon
+DDC_COMPLIANT_M = 2.0  # driving_direction_compliance_threshold
+DDC_VIOLATION_M = 6.0  # driving_direction_violation_threshold
+STOPPED_SPEED = 5e-3  # stopped_speed_threshold (m/s)
+TTC_LOOKAHEAD_S = (0.0, 0.3, 0.6, 0.9)  # arange(0, future_collision_horizon_window * 10, 3) * 0.1
+PROGRESS_MIN_M = 5.0  # progress_distance_threshold
+LANE_DEVIATION_M = 0.5  # lane_keeping_deviation_limit
+LANE_KEEPING_S = 2.0  # lane_keeping_horizon_window
+# scoring/pdm_scorer_utils.py get_collision_type; nuplan is_agent_ahead / is_agent_behind
+EGO_STOPPED_SPEED = 5e-2
+AHEAD_DEG, BEHIND_DEG = 20.0, 150.0
+# scoring/pdm_comfort_metrics.py
+MIN_LON_ACCEL, MAX_LON_ACCEL = -4.05, 2.40
+MAX_ABS_LAT_ACCEL = 4.89
+MAX_ABS_MAG_JERK = 8.37
+MAX_ABS_LON_JERK = 4.13
+MAX_ABS_YAW_RATE = 0.95
+MAX_ABS_YAW_ACCEL = 1.93
+HISTORY_COMFORT_S = 1.5  # metric_cache_processor get_ego_past_trajectory(0, 1.5)
+SIM_DT = 0.1
+
+
+@dataclass(frozen=True)
+class PlanningMetricsConfig:
+    """Args:
+    dt: seconds between plan steps (NAVSIM's 0.5).
+    history_dt: seconds between history rows.
+    drivable_margin: a point within this of a lane centreline is drivable (m).
+    ego_size: (length, width) of the ego box when none is given (m; nuPlan's Pacifica is
+        5.18 x 2.30).
+    """
+
+    dt: float = 0.5
+    history_dt: float = 0.1
+    drivable_margin: float = 2.5
+    ego_size: tuple[float, float] = (5.18, 2.30)
+
+
+def _interp(x: torch.Tensor, factor: int) -> torch.Tensor:
+    """``(B, T, D)`` → ``(B, (T - 1)·factor + 1, D)`` by linear interpolation in time."""
+    if factor == 1:
+        return x
+    a, b = x[:, :-1], x[:, 1:]
+    w = torch.arange(factor, dtype=x.dtype, device=x.device)[None, None, :, None] / factor
+    out = (a[:, :, None] + w * (b - a)[:, :, None]).flatten(1, 2)
+    return torch.cat([out, x[:, -1:]], 1)
+
+
+def _headings(xy: torch.Tensor) -> torch.Tensor:
+    """``(B, T)`` direction of motion into each step (rad); the first is 0 (now), stops keep the last."""
+    d = xy[:, 1:] - xy[:, :-1]
+    moving = d.norm(dim=-1) > 1e-4
+    ang = torch.atan2(d[..., 1], d[..., 0])
+    out = [torch.zeros_like(xy[:, 0, 0])]
+    for t in range(d.shape[1]):
+        out.append(torch.where(moving[:, t], ang[:, t], out[-1]))
+    return torch.stack(out, 1)
+
+
+def _corners(xy: torch.Tensor, yaw: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
+    """``(..., 4, 2)`` corners (front-left, front-right, rear-right, rear-left) of boxes."""
+    signs = torch.tensor([[1, 1], [1, -1], [-1, -1], [-1, 1]], dtype=xy.dtype, device=xy.device)
+    local = signs * size[..., None, :] / 2
+    c, s = yaw.cos()[..., None], yaw.sin()[..., None]
+    x, y = local[..., 0], local[..., 1]
+    return torch.stack([c * x - s * y, s * x + c * y], -1) + xy[..., None, :]
+
+
+def boxes_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Separating-axis test of convex quadrilaterals ``(..., 4, 2)``; True where they overlap."""
+    hit = torch.ones(a.shape[:-2], dtype=torch.bool, device=a.device)
+    for poly in (a, b):
+        edges = torch.roll(poly, -1, dims=-2) - poly
+        axes = torch.stack([-edges[..., 1], edges[..., 0]], -1)  # (..., 4, 2) normals
+        pa = torch.einsum("...vc,...kc->...vk", a, axes)
+        pb = torch.einsum("...vc,...kc->...vk", b, axes)
+        sep = (pa.max(-2).values < pb.min(-2).values) | (pb.max(-2).values < pa.min(-2).values)
+        hit &= ~sep.any(-1)
+    return hit
+
+
+def _lane_geometry(points: torch.Tensor, lanes: torch.Tensor, lane_mask: torch.Tensor):
+    """Distance (m) from ``points`` ``(B, T, Q, 2)`` to every lane segment and the segments' unit
+    directions: ``(B, T, Q, S)`` and ``(B, S, 2)``, +inf for padded lanes."""
+    a, b = lanes[:, :, :-1].flatten(1, 2), lanes[:, :, 1:].flatten(1, 2)  # (B, S, 2)
+    valid = lane_mask[:, :, None].expand(-1, -1, lanes.shape[2] - 1).flatten(1)
+    ab = b - a
+    length2 = (ab * ab).sum(-1).clamp(min=1e-9)
+    p = points[..., None, :]  # (B, T, Q, 1, 2)
+    u = (((p - a[:, None, None]) * ab[:, None, None]).sum(-1) / length2[:, None, None]).clamp(0, 1)
+    d = (p - (a[:, None, None] + u[..., None] * ab[:, None, None])).norm(dim=-1)
+    d = d.masked_fill(~valid[:, None, None], math.inf)
+    direction = ab / length2.sqrt()[..., None]
+    return d, direction
+
+
+def _rolling_sum(x: torch.Tensor, window: int) -> torch.Tensor:
+    c = F.pad(x.cumsum(1), (window, 0))
+    return c[:, window:] - c[:, :-window]
+
+
+def _longest_run(flags: torch.Tensor) -> torch.Tensor:
+    run = torch.zeros_like(flags[:, 0], dtype=torch.long)
+    best = run.clone()
+    for t in range(flags.shape[1]):
+        run = torch.where(flags[:, t], run + 1, torch.zeros_like(run))
+        best = torch.maximum(best, run)
+    return best
+
+
+def _derivative(x: torch.Tensor, dt: float) -> torch.Tensor:
+    """Central differences along dim 1 (one-sided at the ends)."""
+    return torch.gradient(x, spacing=dt, dim=1)[0]
+
+
+def comfort(xy: torch.Tensor, dt: float) -> torch.Tensor:
+    """``(B,)`` 1 where every NAVSIM comfort bound holds along the positions ``(B, T, 2)`` at ``dt`` s.
+
+    Accelerations, jerk, yaw rate and yaw acceleration are central differences of the samples
+    (NAVSIM differentiates the tracked 0.1 s states with Savitzky-Golay filters; differencing a
+    0.5 s plan's linear interpolation instead would turn every speed change into a spike).
+    """
+    v = _derivative(xy, dt)
+    raw = torch.atan2(v[..., 1], v[..., 0])
+    moving = v.norm(dim=-1) > 0.5  # below 0.5 m/s the direction of motion is noise: hold it
+    held = [torch.where(moving[:, 0], raw[:, 0], torch.zeros_like(raw[:, 0]))]
+    for t in range(1, raw.shape[1]):
+        step = torch.remainder(raw[:, t] - held[-1] + math.pi, 2 * math.pi) - math.pi
+        held.append(torch.where(moving[:, t], held[-1] + step, held[-1]))
+    yaw = torch.stack(held, 1)  # unwrapped
+    acc = _derivative(v, dt)
+    heading = torch.stack([yaw.cos(), yaw.sin()], -1)
+    normal = torch.stack([-yaw.sin(), yaw.cos()], -1)
+    lon = (acc * heading).sum(-1)
+    lat = (acc * normal).sum(-1)
+    jerk = _derivative(acc, dt)
+    lon_jerk = _derivative(lon, dt)
+    rate = _derivative(yaw, dt)
+    yaw_acc = _derivative(rate, dt)
+    ok = (
+        (lon > MIN_LON_ACCEL).all(1)
+        & (lon < MAX_LON_ACCEL).all(1)
+        & (lat.abs() < MAX_ABS_LAT_ACCEL).all(1)
+        & (jerk.norm(dim=-1) < MAX_ABS_MAG_JERK).all(1)
+        & (lon_jerk.abs() < MAX_ABS_LON_JERK).all(1)
+        & (rate.abs() < MAX_ABS_YAW_RATE).all(1)
+        & (yaw_acc.abs() < MAX_ABS_YAW_ACCEL).all(1)
+    )
+    return ok.to(xy.dtype)
+
+
+def planning_metrics(
+    plan: torch.Tensor,
+    reference: torch.Tensor,
+    history: torch.Tensor,
+    agents: torch.Tensor,
+    agent_heading: torch.Tensor,
+    agent_size: torch.Tensor,
+    agent_mask: torch.Tensor,
+    lanes: torch.Tensor,
+    lane_mask: torch.Tensor,
+    config: PlanningMetricsConfig | None = None,
+    ego_size: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
+    """Per-scene NC, DAC, DDC, TLC, EP, TTC, LK, HC and EPDMS (see the module docstring).
+
+    Args:
+        plan: the planned ego positions after now (m, ego frame).
+        reference: the logged ego future, same steps (the EP normaliser and its path).
+        history: the ego's past positions, last row now (m), at ``config.history_dt``.
+        agents: other agents' positions now and at the plan's steps; agent_heading (rad),
+            agent_size (length, width; m), agent_mask (observed).
+        lanes: lane centrelines (m), lane_mask: real lanes.
+        ego_size: ``(B, 2)`` (length, width) of the ego (m); ``config.ego_size`` when None.
+
+    Shapes:
+        plan / reference ``(B, F, 2)``; history ``(B, H + 1, 2)``; agents ``(B, A, F + 1, 2)``,
+        agent_heading / agent_mask ``(B, A, F + 1)``, agent_size ``(B, A, 2)``; lanes ``(B, N, P, 2)``,
+        lane_mask ``(B, N)``. Returns ``{name: (B,)}``.
+
+    Raises:
+        ValueError: shapes that do not agree, or a non-finite plan.
+    """
+    cfg = config or PlanningMetricsConfig()
+    b, f, _ = plan.shape
+    if plan.dim() != 3 or plan.shape[-1] != 2 or reference.shape != plan.shape:
+        raise ValueError(
+            f"plan and reference must have the same shape (B, F, 2) m, got {tuple(plan.shape)} and {tuple(reference.shape)}"
+        )
+    if not torch.isfinite(plan).all() or not torch.isfinite(reference).all():
+        raise ValueError("plan and reference must be finite")
+    a = agents.shape[1]
+    if (
+        agents.shape != (b, a, f + 1, 2)
+        or agent_heading.shape != (b, a, f + 1)
+        or agent_mask.shape != (b, a, f + 1)
+        or agent_size.shape != (b, a, 2)
+    ):
+        raise ValueError(
+            f"agents must be ({b}, A, {f + 1}, 2) (now and the plan's steps) with agent_heading / agent_mask "
+            f"({b}, A, {f + 1}) and agent_size ({b}, A, 2), "
+            f"got {tuple(agents.shape)}, {tuple(agent_heading.shape)}, {tuple(agent_mask.shape)}, {tuple(agent_size.shape)}"
+        )
+    if lanes.dim() != 4 or lanes.shape[0] != b or lane_mask.shape != lanes.shape[:2]:
+        raise ValueError(
+            f"lanes must be ({b}, N, P, 2) with lane_mask ({b}, N), got {tuple(lanes.shape)}, {tuple(lane_mask.shape)}"
+        )
+    if history.dim() != 3 or history.shape[0] != b:
+        raise ValueError(f"history must have shape ({b}, H + 1, 2) m, got {tuple(history.shape)}")
+    factor = round(cfg.dt / SIM_DT)
+    zero = plan.new_zeros(b, 1, 2)
+    ego = _interp(torch.cat([zero, plan], 1), factor)  # (B, T, 2) at 0.1 s, T = F·factor + 1
+    yaw = _headings(ego)
+    speed = torch.cat([ego.new_zeros(b, 1), (ego[:, 1:] - ego[:, :-1]).norm(dim=-1) / SIM_DT], 1)
+    size = (ego.new_tensor(cfg.ego_size).expand(b, 2) if ego_size is None else ego_size)[:, None]
+    ego_box = _corners(ego, yaw, size.expand(-1, ego.shape[1], -1))  # (B, T, 4, 2)
+
+    # other agents at 0.1 s (masked steps stay masked)
+    agents = torch.nan_to_num(agents)
+    ax = _interp(agents.flatten(0, 1), factor).reshape(b, a, -1, 2)
+    ah = _interp(torch.nan_to_num(agent_heading).flatten(0, 1)[..., None], factor).reshape(b, a, -1)
+    # a 0.1 s step is observed when both log steps around it are
+    both = agent_mask[:, :, :-1] & agent_mask[:, :, 1:]
+    am = torch.cat([both.repeat_interleave(factor, 2), agent_mask[:, :, -1:]], 2)
+    a_speed = torch.cat([ax.new_zeros(b, a, 1), (ax[:, :, 1:] - ax[:, :, :-1]).norm(dim=-1) / SIM_DT], 2)
+    agent_box = _corners(ax, ah, agent_size[:, :, None].expand(-1, -1, ax.shape[2], -1))
+    t_steps = ego.shape[1]
+
+    # lanes: drivable corridors and their directions
+    d_corner, direction = _lane_geometry(ego_box, lanes, lane_mask)  # (B, T, 4, S)
+    d_centre, _ = _lane_geometry(ego[:, :, None], lanes, lane_mask)
+    drivable = (d_corner.min(-1).values <= cfg.drivable_margin).all(-1)  # (B, T)
+    heading = torch.stack([yaw.cos(), yaw.sin()], -1)
+    agrees = torch.einsum("btc,bsc->bts", heading, direction) > 0
+    on_lane = ((d_centre[:, :, 0] <= cfg.drivable_margin) & agrees).any(-1)  # (B, T)
+
+    dac = drivable.all(1).to(plan.dtype)
+    step = torch.cat([ego.new_zeros(b, 1), (ego[:, 1:] - ego[:, :-1]).norm(dim=-1)], 1)
+    against = _rolling_sum(step * (~on_lane), round(DDC_HORIZON_S / SIM_DT)).amax(1)
+    ddc = torch.where(against < DDC_COMPLIANT_M, 1.0, torch.where(against < DDC_VIOLATION_M, 0.5, 0.0)).to(
+        plan.dtype
+    )
+
+    # collisions (NC): classify each overlap as NAVSIM does
+    rel = ax - ego[:, None]  # (B, A, T, 2)
+    bearing = torch.atan2(rel[..., 1], rel[..., 0]) - yaw[:, None]
+    bearing = torch.rad2deg(torch.remainder(bearing + math.pi, 2 * math.pi) - math.pi).abs()
+    overlap = boxes_overlap(ego_box[:, None].expand_as(agent_box), agent_box) & am
+    front_edge = ego_box[..., :2, :]  # front-left, front-right
+    front = _segment_hits_box(front_edge[:, None].expand(-1, a, -1, -1, -1), agent_box)
+    ego_stopped = (speed <= EGO_STOPPED_SPEED)[:, None]
+    stopped = a_speed <= STOPPED_SPEED
+    rear = bearing > BEHIND_DEG
+    lateral_fault = (~drivable | ~on_lane)[:, None]
+    at_fault = ~ego_stopped & (stopped | (~rear & (front | lateral_fault)))
+    ignored = torch.zeros(b, a, dtype=torch.bool, device=plan.device)
+    fault = torch.zeros(b, dtype=torch.bool, device=plan.device)
+    for t in range(t_steps):
+        hit = overlap[:, :, t] & ~ignored
+        fault |= (hit & at_fault[:, :, t]).any(-1)
+        ignored |= hit & ~at_fault[:, :, t]
+    nc = (~fault).to(plan.dtype)
+
+    # TTC: the ego box pushed ahead at its speed, against the agents then
+    ttc_fail = torch.zeros(b, dtype=torch.bool, device=plan.device)
+    last = t_steps - round(TTC_LOOKAHEAD_S[-1] / SIM_DT)
+    for t in range(last):
+        moving = speed[:, t] >= STOPPED_SPEED
+        for look in TTC_LOOKAHEAD_S:
+            k = t + round(look / SIM_DT)
+            shifted = ego_box[:, t] + (heading[:, t] * speed[:, t, None] * look)[:, None]
+            hit = boxes_overlap(shifted[:, None].expand(-1, a, -1, -1), agent_box[:, :, k]) & am[:, :, k]
+            infraction = (bearing[:, :, t] < AHEAD_DEG) | (
+                lateral_fault[:, 0, t, None] & (bearing[:, :, t] <= BEHIND_DEG)
+            )
+            ttc_fail |= moving & (hit & infraction).any(-1)
+    ttc = (~ttc_fail).to(plan.dtype)
+
+    # EP along the logged future's path
+    ref = torch.cat([zero, reference], 1)
+    ref_progress = _progress_along(ref, ref[:, -1])
+    plan_progress = _progress_along(ref, plan[:, -1]).clamp(min=0)
+    multipliers = nc * dac * ddc
+    norm = torch.maximum(ref_progress, plan_progress * multipliers)
+    ep = torch.where(
+        norm > PROGRESS_MIN_M, (plan_progress / norm.clamp(min=1e-6)).clamp(0, 1), torch.ones_like(norm)
+    )
+
+    lk_fail = _longest_run(d_centre[:, :, 0].amin(-1) > LANE_DEVIATION_M) >= round(LANE_KEEPING_S / SIM_DT)
+    lk = (~lk_fail).to(plan.dtype)
+
+    # comfort on the plan's own steps, after 1.5 s of history taken at the same rate
+    every = max(1, round(cfg.dt / cfg.history_dt))
+    past = history.flip(1)[:, ::every].flip(1)[:, -(round(HISTORY_COMFORT_S / cfg.dt) + 1) :]
+    hc = comfort(torch.cat([past[:, :-1], zero, plan], 1), cfg.dt)
+
+    tlc = torch.ones_like(nc)
+    weighted = (WEIGHTS["ep"] * ep + WEIGHTS["ttc"] * ttc + WEIGHTS["lk"] * lk + WEIGHTS["hc"] * hc) / sum(
+        WEIGHTS.values()
+    )
+    return {
+        "nc": nc,
+        "dac": dac,
+        "ddc": ddc,
+        "tlc": tlc,
+        "ep": ep,
+        "ttc": ttc,
+        "lk": lk,
+        "hc": hc,
+        "epdms": nc * dac * ddc * tlc * weighted,
+    }
+
+
+def _segment_hits_box(segment: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
+    """Whether the segment ``(..., T, 2, 2)`` meets the box ``(..., T, 4, 2)`` (as a thin box)."""
+    a, b = segment[..., 0, :], segment[..., 1, :]
+    thin = torch.stack([a, b, b, a], -2)
+    return boxes_overlap(thin, box)
+
+
+def _progress_along(path: torch.Tensor, point: torch.Tensor) -> torch.Tensor:
+    """Arc length (m) of ``point`` ``(B, 2)`` projected onto the polyline ``path`` ``(B, T, 2)``."""
+    a, b = path[:, :-1], path[:, 1:]
+    ab = b - a
+    seg = ab.norm(dim=-1)
+    u = (((point[:, None] - a) * ab).sum(-1) / (seg**2).clamp(min=1e-9)).clamp(0, 1)
+    d = (point[:, None] - (a + u[..., None] * ab)).norm(dim=-1)
+    best = d.argmin(-1)
+    before = F.pad(seg.cumsum(1), (1, 0))[:, :-1]
+    rows = torch.arange(len(point), device=point.device)
+    return before[rows, best] + u[rows, best] * seg[rows, best]
