@@ -1,0 +1,228 @@
+"""Ego-centred planning samples from real tracks: the ego, the agents around it, two map crops.
+
+A sample is one moving vehicle taken as the ego at one time step ("now"), in its frame (origin at
+its position now, x along its heading now):
+
+* the ego's past ``history_steps`` positions at the log's rate (10 Hz: the raster's faded boxes
+  and the comfort metric's past) and its future at ``future_stride`` steps (NAVSIM's 8 poses of
+  0.5 s), all observed;
+* up to ``max_agents`` other agents nearest to it now (within ``agent_radius``): their history
+  at the log's rate and their boxes now and at the future steps, each step with its mask;
+* the model's map crop (the raster's extent), and a longer crop of the lane centrelines that the
+  planning metrics score the plan against (a plan may leave the model's crop; the road does not
+  end there).
+
+Shapes (S samples, A agent slots, H history rows, F future steps, N / L element slots, P points):
+    ego_history ``(S, H, 2)`` m (last row now = origin), ego_future ``(S, F, 2)``, ego_size ``(S, 2)``;
+    agents_history ``(S, A, H, 2)``, agents_history_heading / _mask ``(S, A, H)``;
+    agents_future ``(S, A, F + 1, 2)`` (now first), agents_future_heading / _mask ``(S, A, F + 1)``;
+    agent_size ``(S, A, 2)``, agent_type ``(S, A)``; gt ``(S, N, P, 2)``, gt_mask / classes ``(S, N)``;
+    lanes ``(S, L, P, 2)``, lane_mask ``(S, L)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mapdiffusion.data.patches import PatchConfig, stack_patches
+from mapdiffusion.data.sampling import PoseSampler, patches_at
+from mapdiffusion.data.schema import VEHICLE_TYPES, ElementClass, Scene
+from mapdiffusion.geometry import to_local
+
+
+def _raster_patch() -> PatchConfig:
+    return PatchConfig(x_range=(-10.0, 40.0), y_range=(-25.0, 25.0), num_points=11)
+
+
+def _lane_patch() -> PatchConfig:
+    return PatchConfig(
+        x_range=(-20.0, 100.0), y_range=(-40.0, 40.0), num_points=20, classes=(ElementClass.CENTERLINE,)
+    )
+
+
+@dataclass(frozen=True)
+class PlanningConfig:
+    """How planning samples are taken.
+
+    Args:
+        history_steps: ``H - 1`` past log steps before now (20 = 2 s at 10 Hz).
+        future_steps: ``F`` plan steps (8 = 4 s at 0.5 s).
+        future_stride: log steps per plan step (5 = 0.5 s at 10 Hz).
+        max_agents: ``A``, the nearest other agents kept.
+        agent_radius: agents farther than this now are left out (m).
+        patch: the model's map crop (the raster's extent).
+        lane_patch: the centreline crop the metrics read.
+        sampler: which ego poses are taken (moving vehicles).
+        max_per_scene: a seeded subset of each scene's poses (None: all).
+    """
+
+    history_steps: int = 20
+    future_steps: int = 8
+    future_stride: int = 5
+    max_agents: int = 16
+    agent_radius: float = 50.0
+    patch: PatchConfig = field(default_factory=_raster_patch)
+    lane_patch: PatchConfig = field(default_factory=_lane_patch)
+    sampler: PoseSampler = field(
+        default_factory=lambda: PoseSampler(stride=10, min_speed=2.0, agent_types=VEHICLE_TYPES)
+    )
+    max_per_scene: int | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("history_steps", "future_steps", "future_stride", "max_agents"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.agent_radius <= 0:
+            raise ValueError(f"agent_radius must be > 0 m, got {self.agent_radius}")
+
+
+@dataclass(frozen=True)
+class PlanningSamples:
+    """Stacked planning samples (see the module docstring for the shapes); index-aligned."""
+
+    ego_history: np.ndarray
+    ego_future: np.ndarray
+    ego_size: np.ndarray
+    agents_history: np.ndarray
+    agents_history_heading: np.ndarray
+    agents_history_mask: np.ndarray
+    agents_future: np.ndarray
+    agents_future_heading: np.ndarray
+    agents_future_mask: np.ndarray
+    agent_size: np.ndarray
+    agent_type: np.ndarray
+    gt: np.ndarray
+    gt_mask: np.ndarray
+    classes: np.ndarray
+    lanes: np.ndarray
+    lane_mask: np.ndarray
+    scenes: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.ego_future.shape[0])
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def _size(size: np.ndarray) -> np.ndarray:
+    """(length, width), with a car's 4.5 x 2.0 m where unknown."""
+    out = np.asarray(size[..., :2], np.float64).copy()
+    fill = np.array([4.5, 2.0])
+    return np.where(np.isfinite(out) & (out > 0), out, fill)
+
+
+def scene_planning_samples(scene: Scene, config: PlanningConfig, seed: int = 0) -> PlanningSamples | None:
+    """The planning samples of one scene (None when it has none).
+
+    An ego pose qualifies when its whole history and every future step are observed.
+    """
+    tracks = scene.tracks
+    hist, fut, stride = config.history_steps, config.future_steps, config.future_stride
+    poses = []
+    for p in config.sampler.poses(tracks):
+        a, t = p.track_index, p.time_index
+        last = t + fut * stride
+        if t - hist < 0 or last >= tracks.num_steps:
+            continue
+        if tracks.valid[a, t - hist : t + 1].all() and tracks.valid[a, t + stride : last + 1 : stride].all():
+            poses.append(p)
+    if config.max_per_scene is not None and len(poses) > config.max_per_scene:
+        keep = np.sort(np.random.default_rng(seed).choice(len(poses), config.max_per_scene, replace=False))
+        poses = [poses[k] for k in keep]
+    if not poses:
+        return None
+    patches = patches_at(scene, poses, config.patch)
+    lanes = patches_at(scene, poses, config.lane_patch)
+    rows = []
+    sizes = _size(tracks.size)
+    for pose in poses:
+        a, t = pose.track_index, pose.time_index
+        hist_t = np.arange(t - hist, t + 1)
+        fut_t = t + stride * np.arange(0, fut + 1)
+
+        def local(xy: np.ndarray, origin=pose.origin, heading=pose.heading) -> np.ndarray:
+            return to_local(xy, origin, heading)
+
+        others = np.flatnonzero(tracks.valid[:, t] & (np.arange(tracks.num_agents) != a))
+        dist = np.linalg.norm(tracks.position[others, t] - pose.origin, axis=-1)
+        near = others[dist <= config.agent_radius][np.argsort(dist[dist <= config.agent_radius])][
+            : config.max_agents
+        ]
+        k = config.max_agents
+        ah = np.zeros((k, hist + 1, 2))
+        ahh = np.zeros((k, hist + 1))
+        ahm = np.zeros((k, hist + 1), bool)
+        af = np.zeros((k, fut + 1, 2))
+        afh = np.zeros((k, fut + 1))
+        afm = np.zeros((k, fut + 1), bool)
+        asz = np.zeros((k, 2))
+        aty = np.zeros(k, np.int64)
+        for i, j in enumerate(near):
+            ahm[i] = tracks.valid[j, hist_t]
+            ah[i] = np.where(ahm[i, :, None], local(tracks.position[j, hist_t]), 0.0)
+            ahh[i] = np.where(ahm[i], _wrap(tracks.heading[j, hist_t] - pose.heading), 0.0)
+            afm[i] = tracks.valid[j, fut_t]
+            af[i] = np.where(afm[i, :, None], local(tracks.position[j, fut_t]), 0.0)
+            afh[i] = np.where(afm[i], _wrap(tracks.heading[j, fut_t] - pose.heading), 0.0)
+            asz[i] = sizes[j]
+            aty[i] = int(tracks.type[j])
+        rows.append(
+            (
+                local(tracks.position[a, hist_t]),
+                local(tracks.position[a, fut_t[1:]]),
+                sizes[a],
+                ah,
+                ahh,
+                ahm,
+                af,
+                afh,
+                afm,
+                asz,
+                aty,
+            )
+        )
+    cols = [np.stack(c) for c in zip(*rows)]
+    batch, lane_batch = stack_patches(patches), stack_patches(lanes)
+    f32 = lambda x: x.astype(np.float32)  # noqa: E731
+    return PlanningSamples(
+        ego_history=f32(cols[0]),
+        ego_future=f32(cols[1]),
+        ego_size=f32(cols[2]),
+        agents_history=f32(cols[3]),
+        agents_history_heading=f32(cols[4]),
+        agents_history_mask=cols[5],
+        agents_future=f32(cols[6]),
+        agents_future_heading=f32(cols[7]),
+        agents_future_mask=cols[8],
+        agent_size=f32(cols[9]),
+        agent_type=cols[10],
+        gt=f32(batch.points),
+        gt_mask=batch.mask,
+        classes=np.where(batch.mask, batch.classes, 0),
+        lanes=f32(lane_batch.points),
+        lane_mask=lane_batch.mask,
+        scenes=np.full(len(poses), scene.name),
+    )
+
+
+def concatenate_planning(parts: Sequence[PlanningSamples]) -> PlanningSamples:
+    """One set from several (element slots padded to the largest N and L).
+
+    Raises:
+        ValueError: ``parts`` is empty.
+    """
+    if not parts:
+        raise ValueError("parts must hold at least one PlanningSamples")
+    out = {}
+    for name in PlanningSamples.__dataclass_fields__:
+        arrays = [getattr(p, name) for p in parts]
+        if name in ("gt", "gt_mask", "classes", "lanes", "lane_mask"):
+            width = max(a.shape[1] for a in arrays)
+            arrays = [np.pad(a, [(0, 0), (0, width - a.shape[1])] + [(0, 0)] * (a.ndim - 2)) for a in arrays]
+        out[name] = np.concatenate(arrays)
+    return PlanningSamples(**out)
