@@ -13,7 +13,8 @@ its position now, x along its heading now):
   end there).
 
 Shapes (S samples, A agent slots, H history rows, F future steps, N / L element slots, P points):
-    ego_history ``(S, H, 2)`` m (last row now = origin), ego_future ``(S, F, 2)``, ego_size ``(S, 2)``;
+    ego_history ``(S, H, 2)`` m (last row now = origin), ego_history_heading ``(S, H)`` rad,
+    ego_future ``(S, F, 2)``, ego_size ``(S, 2)``;
     agents_history ``(S, A, H, 2)``, agents_history_heading / _mask ``(S, A, H)``;
     agents_future ``(S, A, F + 1, 2)`` (now first), agents_future_heading / _mask ``(S, A, F + 1)``;
     agent_size ``(S, A, 2)``, agent_type ``(S, A)``; gt ``(S, N, P, 2)``, gt_mask / classes ``(S, N)``;
@@ -84,6 +85,7 @@ class PlanningSamples:
     """Stacked planning samples (see the module docstring for the shapes); index-aligned."""
 
     ego_history: np.ndarray
+    ego_history_heading: np.ndarray
     ego_future: np.ndarray
     ego_size: np.ndarray
     agents_history: np.ndarray
@@ -174,6 +176,7 @@ def scene_planning_samples(scene: Scene, config: PlanningConfig, seed: int = 0) 
         rows.append(
             (
                 local(tracks.position[a, hist_t]),
+                _wrap(tracks.heading[a, hist_t] - pose.heading),
                 local(tracks.position[a, fut_t[1:]]),
                 sizes[a],
                 ah,
@@ -191,16 +194,17 @@ def scene_planning_samples(scene: Scene, config: PlanningConfig, seed: int = 0) 
     f32 = lambda x: x.astype(np.float32)  # noqa: E731
     return PlanningSamples(
         ego_history=f32(cols[0]),
-        ego_future=f32(cols[1]),
-        ego_size=f32(cols[2]),
-        agents_history=f32(cols[3]),
-        agents_history_heading=f32(cols[4]),
-        agents_history_mask=cols[5],
-        agents_future=f32(cols[6]),
-        agents_future_heading=f32(cols[7]),
-        agents_future_mask=cols[8],
-        agent_size=f32(cols[9]),
-        agent_type=cols[10],
+        ego_history_heading=f32(cols[1]),
+        ego_future=f32(cols[2]),
+        ego_size=f32(cols[3]),
+        agents_history=f32(cols[4]),
+        agents_history_heading=f32(cols[5]),
+        agents_history_mask=cols[6],
+        agents_future=f32(cols[7]),
+        agents_future_heading=f32(cols[8]),
+        agents_future_mask=cols[9],
+        agent_size=f32(cols[10]),
+        agent_type=cols[11],
         gt=f32(batch.points),
         gt_mask=batch.mask,
         classes=np.where(batch.mask, batch.classes, 0),

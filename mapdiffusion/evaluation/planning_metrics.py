@@ -251,6 +251,11 @@ def planning_metrics(
         )
     if history.dim() != 3 or history.shape[0] != b:
         raise ValueError(f"history must have shape ({b}, H + 1, 2) m, got {tuple(history.shape)}")
+    dtype = plan.dtype
+    reference, history, agents, agent_heading, agent_size, lanes = (
+        x.to(dtype) for x in (reference, history, agents, agent_heading, agent_size, lanes)
+    )
+    ego_size = None if ego_size is None else ego_size.to(dtype)
     factor = round(cfg.dt / SIM_DT)
     zero = plan.new_zeros(b, 1, 2)
     ego = _interp(torch.cat([zero, plan], 1), factor)  # (B, T, 2) at 0.1 s, T = F·factor + 1

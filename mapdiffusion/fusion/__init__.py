@@ -27,6 +27,8 @@ _EXPORTS = {
     "PlanOutput": "mapdiffusion.fusion.planner",
     "TruncatedDiffusionPlanner": "mapdiffusion.fusion.planner",
     "kmeans_anchors": "mapdiffusion.fusion.planner",
+    "FusionPlanner": "mapdiffusion.fusion.stack",
+    "stack_inputs": "mapdiffusion.fusion.stack",
 }
 
 __all__ = sorted(_EXPORTS)

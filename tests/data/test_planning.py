@@ -57,7 +57,7 @@ def test_the_ego_frame_history_future_and_agents():
     i = ego[s.agents_future_mask[ego, 0].all(-1)][0]  # a sample the left car is seen all along
     assert np.allclose(s.ego_history[i, -1], 0.0, atol=1e-4)
     assert np.allclose(s.ego_future[i, :, 0], 2.5 * np.arange(1, 9), atol=1e-3)  # 5 m/s, 0.5 s steps
-    assert np.allclose(s.ego_size[i], [4.6, 1.9])
+    assert np.allclose(s.ego_size[i], [4.6, 1.9]) and np.allclose(s.ego_history_heading[i], 0.0, atol=1e-6)
     # the left car: 3.5 m to the left now, 1 m/s faster; the far truck is beyond the radius
     assert s.agents_future_mask[i, 0].all() and not s.agents_future_mask[i, 1:].any()
     assert np.isclose(s.agents_future[i, 0, 0, 1], 3.5, atol=1e-3) and s.agents_future[i, 0, 0, 0] >= 2.0
