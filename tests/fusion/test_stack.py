@@ -93,3 +93,30 @@ def test_the_map_reaches_the_plan():
     a = model.plan(stack_inputs(s, idx, s.gt, s.gt_mask, raster, True))
     b = model.plan(stack_inputs(s, idx, moved, s.gt_mask, raster, True))
     assert not torch.allclose(a.trajectories, b.trajectories, atol=1e-4)
+
+
+def test_the_example_runs_end_to_end_on_real_scenes(shared_data):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[2] / "examples" / "fusion_planner.py"
+    out = subprocess.run(
+        [
+            sys.executable,
+            str(example),
+            "--data",
+            str(shared_data),
+            "--scenes",
+            "1",
+            "--steps",
+            "2",
+            "--batch",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    ).stdout
+    assert "| constant velocity |" in out and "| fusion planner (gt map) |" in out
