@@ -68,7 +68,8 @@ class PredictBenchConfig:
 
     Args:
         seeds: one trained model per variant, horizon and seed.
-        train: how the QCNet-style variants are trained.
+        train: how the QCNet-style variants are trained (the map-anchored target decoder: the
+            regression decoder did not read the map, docs/benchmarks.md).
         train_vectornet: how the VectorNet variants are trained (a step costs about a fifth).
         stride: steps between the windows of a track (5 = 0.5 s).
         num_points: P, points per map element.
@@ -87,7 +88,7 @@ class PredictBenchConfig:
 
     seeds: tuple[int, ...] = (0, 1, 2)
     train: pm.TrainSettings = field(
-        default_factory=lambda: pm.TrainSettings(steps=2000, batch_size=32, hidden_dim=64)
+        default_factory=lambda: pm.TrainSettings(steps=2000, batch_size=32, hidden_dim=64, decoder="targets")
     )
     train_vectornet: pm.TrainSettings = field(
         default_factory=lambda: pm.TrainSettings(steps=2000, batch_size=32, hidden_dim=64)
@@ -126,7 +127,7 @@ class PredictBenchConfig:
     def quick(cls, **overrides) -> PredictBenchConfig:
         base = dict(
             seeds=(0,),
-            train=pm.TrainSettings(steps=150),
+            train=pm.TrainSettings(steps=150, decoder="targets"),
             train_vectornet=pm.TrainSettings(steps=150),
             horizons=(3.0,),
             max_train_per_scene=20,

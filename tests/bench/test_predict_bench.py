@@ -111,11 +111,12 @@ def test_host_inputs_keep_the_online_elements_and_pair_them_with_their_ground_tr
         pm.Variant("vectornet", "online+diffusion", "-", "unet1d"),
     ],
 )
-def test_the_host_loss_trains_the_refiner_it_is_not_detached(variant):
+@pytest.mark.parametrize("decoder", ["regress", "targets"])
+def test_the_host_loss_trains_the_refiner_it_is_not_detached(variant, decoder):
     from mapdiffusion.models.vectornet_predictor import trajectory_loss
 
     pset = _toy_set()
-    settings = pm.TrainSettings(steps=1, batch_size=4, hidden_dim=16, refiner_hidden_dim=16)
+    settings = pm.TrainSettings(steps=1, batch_size=4, hidden_dim=16, refiner_hidden_dim=16, decoder=decoder)
     model = pm.build(variant, pset, settings, seed=0)
     for p in model.refiner.parameters():  # give the zero-initialised output layers values
         p.data.add_(0.01 * torch.randn_like(p))
@@ -132,9 +133,10 @@ def test_the_host_loss_trains_the_refiner_it_is_not_detached(variant):
     assert grads and any(g is not None and g.abs().sum() > 0 for g in grads)
 
 
-def test_a_fresh_refiner_leaves_the_host_prediction_unchanged():
+@pytest.mark.parametrize("decoder", ["regress", "targets"])
+def test_a_fresh_refiner_leaves_the_host_prediction_unchanged(decoder):
     pset = _toy_set()
-    settings = pm.TrainSettings(hidden_dim=16, refiner_hidden_dim=16)
+    settings = pm.TrainSettings(hidden_dim=16, refiner_hidden_dim=16, decoder=decoder)
     plain = pm.build(pm.Variant("qcnet", "online"), pset, settings, seed=3).eval()
     wrapped = pm.build(
         pm.Variant("qcnet", "online+diffusion", "all", "transformer"), pset, settings, seed=3
@@ -327,8 +329,8 @@ def test_end_to_end_on_real_data(shared_data, tmp_path):
     )
     cfg = pb.PredictBenchConfig(
         seeds=(0,),
-        train=pm.TrainSettings(steps=3, hidden_dim=16),
-        train_vectornet=pm.TrainSettings(steps=3, hidden_dim=16),
+        train=pm.TrainSettings(steps=3, hidden_dim=16, decoder="targets"),
+        train_vectornet=pm.TrainSettings(steps=3, hidden_dim=16, decoder="targets"),
         horizons=(3.0, 6.0),
         max_train_per_scene=4,
         max_test_per_scene=4,
