@@ -30,7 +30,7 @@ import numpy as np
 
 from mapdiffusion.data.patches import PatchConfig, stack_patches
 from mapdiffusion.data.sampling import PoseSampler, patches_at
-from mapdiffusion.data.schema import VEHICLE_TYPES, ElementClass, Scene
+from mapdiffusion.data.schema import VEHICLE_TYPES, AgentType, ElementClass, Scene
 from mapdiffusion.geometry import to_local
 
 
@@ -111,10 +111,19 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def _size(size: np.ndarray) -> np.ndarray:
-    """(length, width), with a car's 4.5 x 2.0 m where unknown."""
+DEFAULT_SIZE = {
+    AgentType.PEDESTRIAN: (0.8, 0.8),
+    AgentType.CYCLIST: (2.0, 0.8),
+    AgentType.MOTORCYCLIST: (2.2, 0.9),
+    AgentType.BUS: (12.0, 2.6),
+}
+"""(length, width) (m) of an agent whose size is unknown, by type; a car's 4.5 x 2.0 otherwise."""
+
+
+def _size(size: np.ndarray, types: np.ndarray) -> np.ndarray:
+    """(length, width), with the type's default where unknown."""
     out = np.asarray(size[..., :2], np.float64).copy()
-    fill = np.array([4.5, 2.0])
+    fill = np.array([DEFAULT_SIZE.get(AgentType(int(t)), (4.5, 2.0)) for t in types]).reshape(-1, 2)
     return np.where(np.isfinite(out) & (out > 0), out, fill)
 
 
@@ -141,7 +150,7 @@ def scene_planning_samples(scene: Scene, config: PlanningConfig, seed: int = 0) 
     patches = patches_at(scene, poses, config.patch)
     lanes = patches_at(scene, poses, config.lane_patch)
     rows = []
-    sizes = _size(tracks.size)
+    sizes = _size(tracks.size, tracks.type)
     for pose in poses:
         a, t = pose.track_index, pose.time_index
         hist_t = np.arange(t - hist, t + 1)

@@ -22,6 +22,10 @@ The definitions and constants follow NAVSIM v2 (autonomousvision/navsim; the fil
   data have no static objects, so the 0.5 case does not arise. A *lateral* collision is at fault
   when the ego is outside the drivable area or on no lane corridor that agrees with its heading
   (NAVSIM: in multiple lanes or off the drivable area).
+* **Now**: the ego's speed at t = 0 is its logged speed (the last history step), an agent's
+  the speed of its first plan interval; an overlap at t = 0 is classified like any other.
+  TTC ignores an agent from the first hit that is no infraction on, and the agents NC ignored.
+* **A scene without lanes** scores DAC = LK = 0 (no point is drivable); leave such scenes out.
 * **Left out**: traffic-light compliance (the samples carry no light states; TLC = 1) and
   extended comfort (it compares consecutive frames' plans; its weight is dropped, as NAVSIM does
   for a frame without a neighbour). The human-penalty filter is not applied.
@@ -136,6 +140,17 @@ def _lane_geometry(points: torch.Tensor, lanes: torch.Tensor, lane_mask: torch.T
     d = d.masked_fill(~valid[:, None, None], math.inf)
     direction = ab / length2.sqrt()[..., None]
     return d, direction
+
+
+def _wrap(a: torch.Tensor) -> torch.Tensor:
+    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+
+
+def _ratio(name: str, a: float, b: float) -> int:
+    r = round(a / b)
+    if r < 1 or abs(r * b - a) > 1e-6:
+        raise ValueError(f"{name} must be a whole multiple of {b} s, got {a} s")
+    return r
 
 
 def _rolling_sum(x: torch.Tensor, window: int) -> torch.Tensor:
@@ -256,22 +271,33 @@ def planning_metrics(
         x.to(dtype) for x in (reference, history, agents, agent_heading, agent_size, lanes)
     )
     ego_size = None if ego_size is None else ego_size.to(dtype)
-    factor = round(cfg.dt / SIM_DT)
+    factor = _ratio("dt", cfg.dt, SIM_DT)
+    _ratio("dt / history_dt", cfg.dt, cfg.history_dt)
     zero = plan.new_zeros(b, 1, 2)
     ego = _interp(torch.cat([zero, plan], 1), factor)  # (B, T, 2) at 0.1 s, T = F·factor + 1
     yaw = _headings(ego)
-    speed = torch.cat([ego.new_zeros(b, 1), (ego[:, 1:] - ego[:, :-1]).norm(dim=-1) / SIM_DT], 1)
+    # speed into each step; now, the logged speed (the last history step)
+    now = (history[:, -1] - history[:, -2]).norm(dim=-1) / cfg.history_dt
+    speed = torch.cat([now[:, None], (ego[:, 1:] - ego[:, :-1]).norm(dim=-1) / SIM_DT], 1)
     size = (ego.new_tensor(cfg.ego_size).expand(b, 2) if ego_size is None else ego_size)[:, None]
     ego_box = _corners(ego, yaw, size.expand(-1, ego.shape[1], -1))  # (B, T, 4, 2)
 
     # other agents at 0.1 s (masked steps stay masked)
     agents = torch.nan_to_num(agents)
     ax = _interp(agents.flatten(0, 1), factor).reshape(b, a, -1, 2)
-    ah = _interp(torch.nan_to_num(agent_heading).flatten(0, 1)[..., None], factor).reshape(b, a, -1)
-    # a 0.1 s step is observed when both log steps around it are
+    # headings unwrapped along time before they are interpolated (oncoming traffic sits at ±π)
+    h = torch.nan_to_num(agent_heading)
+    h = torch.cat([h[..., :1], h[..., :1] + torch.cumsum(_wrap(h.diff(dim=-1)), -1)], -1)
+    ah = _interp(h.flatten(0, 1)[..., None], factor).reshape(b, a, -1)
+    # a log step is observed as given; a step between two log steps when both are
     both = agent_mask[:, :, :-1] & agent_mask[:, :, 1:]
     am = torch.cat([both.repeat_interleave(factor, 2), agent_mask[:, :, -1:]], 2)
-    a_speed = torch.cat([ax.new_zeros(b, a, 1), (ax[:, :, 1:] - ax[:, :, :-1]).norm(dim=-1) / SIM_DT], 2)
+    am[:, :, ::factor] = agent_mask
+    # an agent's speed over each log interval observed at both ends (backward difference; the
+    # first interval's speed stands for now), zero where unknown
+    log_speed = (agents[:, :, 1:] - agents[:, :, :-1]).norm(dim=-1) / cfg.dt
+    log_speed = log_speed.masked_fill(~both, 0.0)
+    a_speed = torch.cat([log_speed[:, :, :1], log_speed.repeat_interleave(factor, 2)], 2)
     agent_box = _corners(ax, ah, agent_size[:, :, None].expand(-1, -1, ax.shape[2], -1))
     t_steps = ego.shape[1]
 
@@ -309,20 +335,24 @@ def planning_metrics(
         fault |= (hit & at_fault[:, :, t]).any(-1)
         ignored |= hit & ~at_fault[:, :, t]
     nc = (~fault).to(plan.dtype)
+    ignored_by_nc = ignored
 
     # TTC: the ego box pushed ahead at its speed, against the agents then
     ttc_fail = torch.zeros(b, dtype=torch.bool, device=plan.device)
+    skip = ignored_by_nc.clone()  # a hit that is no infraction ignores the agent from then on
     last = t_steps - round(TTC_LOOKAHEAD_S[-1] / SIM_DT)
     for t in range(last):
-        moving = speed[:, t] >= STOPPED_SPEED
+        moving = (speed[:, t] >= STOPPED_SPEED)[:, None]
+        infraction = (bearing[:, :, t] < AHEAD_DEG) | (
+            lateral_fault[:, 0, t, None] & (bearing[:, :, t] <= BEHIND_DEG)
+        )
         for look in TTC_LOOKAHEAD_S:
             k = t + round(look / SIM_DT)
             shifted = ego_box[:, t] + (heading[:, t] * speed[:, t, None] * look)[:, None]
             hit = boxes_overlap(shifted[:, None].expand(-1, a, -1, -1), agent_box[:, :, k]) & am[:, :, k]
-            infraction = (bearing[:, :, t] < AHEAD_DEG) | (
-                lateral_fault[:, 0, t, None] & (bearing[:, :, t] <= BEHIND_DEG)
-            )
-            ttc_fail |= moving & (hit & infraction).any(-1)
+            hit &= moving & ~skip
+            ttc_fail |= (hit & infraction).any(-1)
+            skip |= hit & ~infraction
     ttc = (~ttc_fail).to(plan.dtype)
 
     # EP along the logged future's path

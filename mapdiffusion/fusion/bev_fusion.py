@@ -10,6 +10,11 @@ DiffSemanticFusion fuses three views of the scene into one BEV tensor ``U`` (C �
 * an optional BEV tensor ``(B, C_bev, H', W')`` from a camera encoder, resized bilinearly to the
   grid (no camera images ship with this project: benchmarks feed a stand-in and say which).
 
+The raster branch's cell ``j`` is centred on raster pixel ``stride·j`` (a stride-2 convolution
+with padding 1 centres its output on every second input pixel), half a cell less one pixel from
+the grid cell's centre the graph scatter and the planner use (0.75 m at the defaults); the
+convolutions' receptive fields cover that shift.
+
 ``mode="concat"`` concatenates the branches and mixes them with a 1 × 1 convolution;
 ``mode="add"`` projects each branch to ``out_channels`` (1 × 1) and sums them. A branch can be
 switched off (``None``) for the ablations.

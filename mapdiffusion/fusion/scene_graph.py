@@ -164,7 +164,7 @@ def build_scene_graph(
         cos = (direction * heading).sum(-1) / direction.norm(dim=-1).clamp(min=1e-6)
         on = (dist.min(-1).values <= cfg.lane_radius) & (cos >= math.cos(math.pi / 4))
     else:
-        on = torch.zeros(a, len(lanes), dtype=torch.bool)
+        on = torch.zeros(a, len(lanes), dtype=torch.bool, device=map_points.device)
     data["agent", "on", "lane"].edge_index = _pairs(on)
 
     if len(lanes):
@@ -177,7 +177,7 @@ def build_scene_graph(
         )
         neighbour.fill_diagonal_(False)
     else:
-        succ = neighbour = torch.zeros(0, 0, dtype=torch.bool)
+        succ = neighbour = torch.zeros(0, 0, dtype=torch.bool, device=map_points.device)
     data["lane", "succ", "lane"].edge_index = _pairs(succ)
     data["lane", "neighbour", "lane"].edge_index = _pairs(neighbour)
     for kind, rel in (("line", "bounds"), ("crossing", "crosses")):
@@ -187,7 +187,7 @@ def build_scene_graph(
             gap = gap.reshape(len(other), other.shape[1], len(lanes), -1).amin((1, 3))
             touch = gap <= cfg.lane_radius
         else:
-            touch = torch.zeros(len(other), len(lanes), dtype=torch.bool)
+            touch = torch.zeros(len(other), len(lanes), dtype=torch.bool, device=map_points.device)
         data[kind, rel, "lane"].edge_index = _pairs(touch)
     for src, rel, dst in EDGE_TYPES:
         data[dst, f"rev_{rel}", src].edge_index = data[src, rel, dst].edge_index.flip(0)

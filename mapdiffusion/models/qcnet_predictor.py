@@ -37,6 +37,7 @@ from torch_geometric.data import Batch, HeteroData
 from mapdiffusion.models.angles import wrap_angle
 from mapdiffusion.models.attention_layer import AttentionLayer
 from mapdiffusion.models.fourier_embedding import FourierEmbedding
+from mapdiffusion.models.qcnet_fields import dataset_vocabulary
 from mapdiffusion.models.qcnet_map_encoder import QCNetMapEncoder
 from mapdiffusion.models.target_decoder import TargetDecoder, TargetPrediction, centreline_candidates
 from mapdiffusion.models.vectornet_predictor import TrajectoryPrediction
@@ -132,6 +133,7 @@ class QCNetPredictor(nn.Module):
         self.r_a2m_emb = FourierEmbedding(3, h, config.num_freq_bands)
         self.a2m = AttentionLayer(h, heads, h // heads, config.dropout, bipartite=True, has_pos_emb=True)
         if config.decoder == "targets":
+            self._centreline_type = int(dataset_vocabulary(config.dataset).point_type["CENTERLINE"])
             self.targets = TargetDecoder(
                 h, config.future_steps, config.num_modes, config.num_freq_bands, nms_radius=config.nms_radius
             )
@@ -237,7 +239,7 @@ class QCNetPredictor(nn.Module):
         r = self.r_a2m_emb(continuous_inputs=r, categorical_embs=None)
         x_agent = self.a2m((x_pl, x_agent), r, torch.stack([src, scene_pl[src]]))
         if cfg.decoder == "targets":
-            on_map = centreline_candidates(map_data, x_pl, -self.targets.min_reach)
+            on_map = centreline_candidates(map_data, x_pl, -self.targets.min_reach, self._centreline_type)
             both = history_mask[:, -1] & history_mask[:, -2]
             last_step = (history[:, -1] - history[:, -2]).masked_fill(~both[:, None], 0.0)
             return self.targets(x_agent, on_map, last_step)

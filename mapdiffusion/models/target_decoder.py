@@ -3,7 +3,8 @@
 TNT (Zhao et al., 2020) made a predictor read its map by choosing *where* to go among points of
 the map: a future that ends on a lane ends near one of its centreline points. Per scene:
 
-1. candidates ``c``: points on the map's lane centrelines ahead of the agent, each with its
+1. candidates ``c``: points on the map's lane centrelines (from ``-min_reach`` m along the
+   heading on), each with its
    lane's heading and a feature of its element (:func:`centreline_candidates` for a QCNet map
    graph, :func:`vector_candidates` for vector rows: the start and middle of every segment), and
    a fixed polar grid in the agent's frame (radii scaled by the distance the agent would cover at
@@ -75,10 +76,13 @@ class Candidates(NamedTuple):
     scene: torch.Tensor
 
 
-def centreline_candidates(map_data, x_pl: torch.Tensor, min_x: float) -> Candidates:
+def centreline_candidates(
+    map_data, x_pl: torch.Tensor, min_x: float, centreline_type: int = int(PointType.CENTERLINE)
+) -> Candidates:
     """The centreline candidates of a QCNet map graph: the start and middle of every segment
-    (``map_point.type == CENTERLINE``) starting ahead of ``min_x`` (m) along the heading, with
-    its polygon's encoder feature.
+    (``map_point.type == centreline_type``, the dataset vocabulary's ``CENTERLINE``) starting at
+    ``x > min_x`` (m) along the heading, with its polygon's encoder feature. A polyline's last
+    vertex is not a candidate; the offsets reach past it.
 
     Shapes:
         x_pl ``(N_pl, H)``; the graph's ``map_point`` fields as
@@ -87,7 +91,7 @@ def centreline_candidates(map_data, x_pl: torch.Tensor, min_x: float) -> Candida
     pt = map_data["map_point"]
     device = x_pl.device
     ahead = pt["position"][:, 0] > min_x
-    lane = torch.nonzero((pt["type"].long() == int(PointType.CENTERLINE)) & ahead).squeeze(-1)
+    lane = torch.nonzero((pt["type"].long() == int(centreline_type)) & ahead).squeeze(-1)
     src, dst = map_data[PT2PL]["edge_index"]
     polygon = torch.zeros(pt["position"].shape[0], dtype=torch.long, device=device)
     polygon[src] = dst
@@ -242,9 +246,11 @@ class TargetDecoder(nn.Module):
         grid = self.grid(last_step)
         pos = torch.cat([on_map.position.to(last_step.dtype), grid.position])
         heading = torch.cat([on_map.heading.to(last_step.dtype), grid.heading])
-        feat = torch.cat(
-            [on_map.feature, on_map.feature.new_zeros(len(grid.scene), on_map.feature.shape[-1])]
+        width = self.kind_emb.embedding_dim
+        on_feat = (
+            on_map.feature if on_map.feature is not None else context.new_zeros(len(on_map.scene), width)
         )
+        feat = torch.cat([on_feat, on_feat.new_zeros(len(grid.scene), width)])
         scene = torch.cat([on_map.scene.long(), grid.scene])
         kind = torch.cat([torch.ones_like(on_map.scene), torch.zeros_like(grid.scene)]).long()
         emb = self.cand_emb(
@@ -303,13 +309,17 @@ class TargetDecoder(nn.Module):
     ) -> torch.Tensor:
         """TNT's candidate, offset and teacher-forced completion losses (see the module docstring).
 
+        Only scenes whose last future step is observed count: a truncated future's last valid
+        point is not where the agent is at step ``F``, so it can label no end point (the
+        winner-takes-all loss still trains on it).
+
         Shapes:
-            future ``(B, F, 2)`` m, future_mask ``(B, F)``; scenes without a valid step count zero.
+            future ``(B, F, 2)`` m, future_mask ``(B, F)``.
         """
         b, f = future_mask.shape
         future = future.masked_fill(~future_mask[..., None], 0.0)
         valid = future_mask.to(future.dtype)
-        ok = future_mask.any(-1)
+        ok = future_mask[:, -1]
         last = (future_mask * torch.arange(f, device=future.device)).argmax(-1)
         end = future[torch.arange(b, device=future.device), last]  # (B, 2)
         dist = (

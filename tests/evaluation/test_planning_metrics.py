@@ -163,3 +163,34 @@ def test_bad_inputs_name_the_argument():
     bad[0, 3, 0] = float("nan")
     with pytest.raises(ValueError, match="finite"):
         _score(bad)
+
+
+def test_an_oncoming_car_whose_heading_wraps_at_pi_is_no_collision():
+    t = torch.arange(9) * 0.5
+    # 3 m to the left: turned by 90 degrees between its steps it would reach into the ego's lane
+    path = torch.stack([60.0 - 10.0 * t, torch.full_like(t, 3.0)], -1)
+    for heading in (torch.full((9,), 3.13), torch.tensor([3.13, -3.13] * 4 + [3.13])):
+        agent = {**_agent(path), "agent_heading": heading.expand(1, 1, 9).clone()}
+        s = _score(_straight(), agents=agent)
+        assert s["nc"] == 1 and s["ttc"] == 1, heading
+
+
+def test_a_car_already_touching_at_t0_is_still_hit():
+    # the logged speed now is 10 m/s, so the ego is not "stopped" at t = 0
+    s = _score(_straight(8.0), agents=_agent([4.5, 0.0]))  # overlapping by 0.34 m now
+    assert s["nc"] == 0
+
+
+def test_plan_steps_must_divide_into_the_simulation_step():
+    from mapdiffusion.evaluation.planning_metrics import PlanningMetricsConfig
+
+    with pytest.raises(ValueError, match="whole multiple"):
+        planning_metrics(
+            _straight(),
+            _straight(),
+            _history(),
+            **_agent([50.0, 50.0]),
+            lanes=_lanes((0.0, 1))[0],
+            lane_mask=_lanes((0.0, 1))[1],
+            config=PlanningMetricsConfig(dt=0.25),
+        )

@@ -254,3 +254,26 @@ def test_vectornet_targets_need_the_centreline_column():
         VectorNetPredictorConfig(map_vector_dim=9, agent_vector_dim=6, decoder="targets")
     with pytest.raises(ValueError, match="centreline_column"):
         VectorNetPredictorConfig(map_vector_dim=9, agent_vector_dim=6, decoder="targets", centreline_column=8)
+
+
+def test_the_nuscenes_vocabulary_finds_its_centrelines_too():
+    cfg = QCNetPredictorConfig(**{**CFG.to_dict(), "dataset": "nuscenes"})
+    torch.manual_seed(0)
+    model = QCNetPredictor(cfg).eval()
+    graph = map_to_heterodata([_lane(), _lane(1.8)], [3, 0], dataset="nuscenes")
+    with torch.no_grad():
+        out = model(**_inputs([graph]))
+    assert out.candidate_mask.sum() == 6 * len(SEGMENT_FRACTIONS) + GRID
+
+
+def test_a_truncated_future_labels_no_end_point(model):
+    with torch.no_grad():
+        out = model(**_inputs([_scene(), _scene(2.0)]))
+    future = torch.stack([torch.arange(1.0, 9.0), torch.zeros(8)], -1).expand(2, -1, -1).clone()
+    mask = torch.ones(2, 8, dtype=torch.bool)
+    mask[1, 5:] = False  # the agent leaves the log: its last valid point is no end point
+    both = model.auxiliary_loss(out, future, mask)
+    first = model.auxiliary_loss(
+        type(out)(**{k: getattr(out, k)[:1] for k in out.__dataclass_fields__}), future[:1], mask[:1]
+    )
+    assert torch.allclose(both, first)
