@@ -70,7 +70,8 @@ class PredictBenchConfig:
         seeds: one trained model per variant, horizon and seed.
         train: how the QCNet-style variants are trained (the map-anchored target decoder: the
             regression decoder did not read the map, docs/benchmarks.md).
-        train_vectornet: how the VectorNet variants are trained (a step costs about a fifth).
+        train_vectornet: how the VectorNet variants are trained (a step costs about a fifth; the
+            target decoder too).
         stride: steps between the windows of a track (5 = 0.5 s).
         num_points: P, points per map element.
         horizons: future lengths (s) at 10 Hz; each has its own samples and models.
@@ -91,7 +92,7 @@ class PredictBenchConfig:
         default_factory=lambda: pm.TrainSettings(steps=2000, batch_size=32, hidden_dim=64, decoder="targets")
     )
     train_vectornet: pm.TrainSettings = field(
-        default_factory=lambda: pm.TrainSettings(steps=2000, batch_size=32, hidden_dim=64)
+        default_factory=lambda: pm.TrainSettings(steps=2000, batch_size=32, hidden_dim=64, decoder="targets")
     )
     stride: int = 5
     num_points: int = 11
@@ -128,7 +129,7 @@ class PredictBenchConfig:
         base = dict(
             seeds=(0,),
             train=pm.TrainSettings(steps=150, decoder="targets"),
-            train_vectornet=pm.TrainSettings(steps=150),
+            train_vectornet=pm.TrainSettings(steps=150, decoder="targets"),
             horizons=(3.0,),
             max_train_per_scene=20,
             max_test_per_scene=10,
