@@ -44,6 +44,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from mapdiffusion.models.angles import wrap_angle
+
 # NAVSIM v2 scoring/pdm_scorer.py, PDMScorerConfig
 WEIGHTS = {"ep": 5.0, "ttc": 5.0, "lk": 2.0, "hc": 2.0}  # ec (2) is left out
 DDC_HORIZON_S = 1.0  # driving_direction_horizon
@@ -142,10 +144,6 @@ def _lane_geometry(points: torch.Tensor, lanes: torch.Tensor, lane_mask: torch.T
     return d, direction
 
 
-def _wrap(a: torch.Tensor) -> torch.Tensor:
-    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
-
-
 def _ratio(name: str, a: float, b: float) -> int:
     r = round(a / b)
     if r < 1 or abs(r * b - a) > 1e-6:
@@ -184,7 +182,7 @@ def comfort(xy: torch.Tensor, dt: float) -> torch.Tensor:
     moving = v.norm(dim=-1) > 0.5  # below 0.5 m/s the direction of motion is noise: hold it
     held = [torch.where(moving[:, 0], raw[:, 0], torch.zeros_like(raw[:, 0]))]
     for t in range(1, raw.shape[1]):
-        step = torch.remainder(raw[:, t] - held[-1] + math.pi, 2 * math.pi) - math.pi
+        step = wrap_angle(raw[:, t] - held[-1])
         held.append(torch.where(moving[:, t], held[-1] + step, held[-1]))
     yaw = torch.stack(held, 1)  # unwrapped
     acc = _derivative(v, dt)
@@ -287,7 +285,7 @@ def planning_metrics(
     ax = _interp(agents.flatten(0, 1), factor).reshape(b, a, -1, 2)
     # headings unwrapped along time before they are interpolated (oncoming traffic sits at ±π)
     h = torch.nan_to_num(agent_heading)
-    h = torch.cat([h[..., :1], h[..., :1] + torch.cumsum(_wrap(h.diff(dim=-1)), -1)], -1)
+    h = torch.cat([h[..., :1], h[..., :1] + torch.cumsum(wrap_angle(h.diff(dim=-1)), -1)], -1)
     ah = _interp(h.flatten(0, 1)[..., None], factor).reshape(b, a, -1)
     # a log step is observed as given; a step between two log steps when both are
     both = agent_mask[:, :, :-1] & agent_mask[:, :, 1:]
@@ -319,7 +317,7 @@ def planning_metrics(
     # collisions (NC): classify each overlap as NAVSIM does
     rel = ax - ego[:, None]  # (B, A, T, 2)
     bearing = torch.atan2(rel[..., 1], rel[..., 0]) - yaw[:, None]
-    bearing = torch.rad2deg(torch.remainder(bearing + math.pi, 2 * math.pi) - math.pi).abs()
+    bearing = torch.rad2deg(wrap_angle(bearing)).abs()
     overlap = boxes_overlap(ego_box[:, None].expand_as(agent_box), agent_box) & am
     front_edge = ego_box[..., :2, :]  # front-left, front-right
     front = _segment_hits_box(front_edge[:, None].expand(-1, a, -1, -1, -1), agent_box)
