@@ -8,6 +8,11 @@ from __future__ import annotations
 import numpy as np
 
 
+def wrap_angle(angle: np.ndarray) -> np.ndarray:
+    """Angles (rad) wrapped into ``[-π, π)``."""
+    return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
 def rotation_matrix(heading: float) -> np.ndarray:
     """The 2x2 matrix that rotates a vector by ``heading`` radians."""
     c, s = np.cos(heading), np.sin(heading)

@@ -31,7 +31,7 @@ import numpy as np
 from mapdiffusion.data.patches import PatchConfig, stack_patches
 from mapdiffusion.data.sampling import PoseSampler, patches_at
 from mapdiffusion.data.schema import VEHICLE_TYPES, AgentType, ElementClass, Scene
-from mapdiffusion.geometry import to_local
+from mapdiffusion.geometry import to_local, wrap_angle
 
 
 def _raster_patch() -> PatchConfig:
@@ -107,10 +107,6 @@ class PlanningSamples:
         return int(self.ego_future.shape[0])
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
 DEFAULT_SIZE = {
     AgentType.PEDESTRIAN: (0.8, 0.8),
     AgentType.CYCLIST: (2.0, 0.8),
@@ -176,16 +172,16 @@ def scene_planning_samples(scene: Scene, config: PlanningConfig, seed: int = 0) 
         for i, j in enumerate(near):
             ahm[i] = tracks.valid[j, hist_t]
             ah[i] = np.where(ahm[i, :, None], local(tracks.position[j, hist_t]), 0.0)
-            ahh[i] = np.where(ahm[i], _wrap(tracks.heading[j, hist_t] - pose.heading), 0.0)
+            ahh[i] = np.where(ahm[i], wrap_angle(tracks.heading[j, hist_t] - pose.heading), 0.0)
             afm[i] = tracks.valid[j, fut_t]
             af[i] = np.where(afm[i, :, None], local(tracks.position[j, fut_t]), 0.0)
-            afh[i] = np.where(afm[i], _wrap(tracks.heading[j, fut_t] - pose.heading), 0.0)
+            afh[i] = np.where(afm[i], wrap_angle(tracks.heading[j, fut_t] - pose.heading), 0.0)
             asz[i] = sizes[j]
             aty[i] = int(tracks.type[j])
         rows.append(
             (
                 local(tracks.position[a, hist_t]),
-                _wrap(tracks.heading[a, hist_t] - pose.heading),
+                wrap_angle(tracks.heading[a, hist_t] - pose.heading),
                 local(tracks.position[a, fut_t[1:]]),
                 sizes[a],
                 ah,

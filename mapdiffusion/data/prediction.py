@@ -24,7 +24,7 @@ from mapdiffusion.data.discover import SceneRef
 from mapdiffusion.data.patches import PatchConfig, stack_patches
 from mapdiffusion.data.sampling import PoseSampler, patches_at
 from mapdiffusion.data.schema import Scene
-from mapdiffusion.geometry import to_local
+from mapdiffusion.geometry import to_local, wrap_angle
 
 log = logging.getLogger(__name__)
 
@@ -108,7 +108,7 @@ def turning(samples: PredictionSamples, min_turn_deg: float = TURN_DEG) -> np.nd
         return np.zeros(len(samples), bool)
     last = np.where(mask, np.arange(mask.shape[1]), -1).max(1)
     final = np.take_along_axis(samples.future_heading, np.maximum(last, 0)[:, None], 1)[:, 0]
-    return (last >= 0) & (np.abs(_wrap(final)) >= np.deg2rad(min_turn_deg))
+    return (last >= 0) & (np.abs(wrap_angle(final)) >= np.deg2rad(min_turn_deg))
 
 
 def turn_ahead(
@@ -121,12 +121,8 @@ def turn_ahead(
     first = np.where(samples.history_mask, np.arange(samples.history_mask.shape[1]), np.inf).min(1)
     first = np.nan_to_num(first, posinf=samples.history_mask.shape[1] - 1).astype(int)
     start = np.take_along_axis(samples.history_heading, first[:, None], 1)[:, 0]
-    straight = np.abs(_wrap(start)) <= np.deg2rad(max_history_turn_deg)
+    straight = np.abs(wrap_angle(start)) <= np.deg2rad(max_history_turn_deg)
     return turning(samples, min_turn_deg) & straight
-
-
-def _wrap(angle: np.ndarray) -> np.ndarray:
-    return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
 def scene_samples(scene: Scene, config: PredictionConfig, seed: int = 0) -> PredictionSamples | None:
@@ -163,11 +159,11 @@ def scene_samples(scene: Scene, config: PredictionConfig, seed: int = 0) -> Pred
         fut_t = np.minimum(fut_t, tracks.num_steps - 1)
         fut_mask &= tracks.valid[a, fut_t]
         future = to_local(tracks.position[a, fut_t], pose.origin, pose.heading)
-        future_heading = _wrap(tracks.heading[a, fut_t] - pose.heading)
+        future_heading = wrap_angle(tracks.heading[a, fut_t] - pose.heading)
         rows.append(
             (
                 to_local(tracks.position[a, hist_t], pose.origin, pose.heading),
-                _wrap(tracks.heading[a, hist_t] - pose.heading),
+                wrap_angle(tracks.heading[a, hist_t] - pose.heading),
                 tracks.valid[a, hist_t],
                 np.where(fut_mask[:, None], future, 0.0),
                 np.where(fut_mask, future_heading, 0.0),
