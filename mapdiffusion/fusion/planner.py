@@ -13,9 +13,14 @@ an anchor ``a`` noised to ``t`` is ``a / s + σ_t·ε`` with ``s = coord_scale``
 
 The cascade decoder: each anchor is a query (its noisy trajectory, the step, the ego state);
 each of ``num_layers`` layers samples the BEV grid ``U`` at the query's current trajectory
-points (bilinear), attends to the agents and to the other anchors, and refines the trajectory by
-an offset; every layer's output is supervised. ``diffusion=False`` is the plain-regression twin:
-the same decoder fed the un-noised anchors at ``t = 0``, one pass.
+points (bilinear), attends to the agents and to the other anchors, and predicts an offset. The
+first layer's ``x̂_0`` is the query's own anchor plus its offset (query ``k`` always carries
+anchor ``k``, through every sampler step); each later layer adds its offset to the previous
+``x̂_0``. Every layer's output is supervised. (An offset on the noisy sample itself would have
+to learn the noise back out: on straight plans differing only in speed it removed under half of
+it in 1000 steps, where the anchor-based ``x̂_0`` was within 0.1 m in 200.)
+``diffusion=False`` is the plain-regression twin: the same decoder fed the un-noised anchors at
+``t = 0``, one pass.
 
 Shapes: ``B`` scenes, ``K`` anchors, ``F`` future steps; trajectories ``(B, K, F, 2)`` m in the
 ego frame (x ahead, y left).
@@ -175,9 +180,7 @@ class TruncatedDiffusionPlanner(nn.Module):
         self.schedule = NoiseSchedule(num_train_timesteps=cfg.num_train_timesteps)
         self.truncation = Truncation(cfg.t_trunc, cfg.num_train_timesteps)
         h = cfg.hidden_dim
-        self.traj_in = nn.Sequential(
-            nn.Linear(2 * cfg.future_steps, h), nn.LayerNorm(h), nn.ReLU(), nn.Linear(h, h)
-        )
+        self.traj_in = nn.Sequential(nn.Linear(2 * cfg.future_steps, h), nn.ReLU(), nn.Linear(h, h))
         self.time_in = nn.Sequential(nn.Linear(h, h), nn.SiLU(), nn.Linear(h, h))
         self.ego_in = nn.Sequential(nn.Linear(cfg.ego_dim, h), nn.LayerNorm(h), nn.ReLU(), nn.Linear(h, h))
         self.layers = nn.ModuleList(_CascadeLayer(cfg) for _ in range(cfg.num_layers))
@@ -224,11 +227,15 @@ class TruncatedDiffusionPlanner(nn.Module):
         tokens = torch.cat([agent_tokens, agent_tokens.new_zeros(b, 1, agent_tokens.shape[-1])], 1)
         pad = torch.cat([pad, ~empty[:, None]], 1)
         layers = []
-        for layer in self.layers:
+        for i, layer in enumerate(self.layers):
             q = q + layer.bev(self._sample_bev(bev, traj))
             q = q + layer.agents(layer.norm(q), tokens, tokens, key_padding_mask=pad)[0]
             q = layer.anchors(q)
-            traj = traj + rearrange(layer.offset(q), "b k (f c) -> b k f c", c=2) * cfg.coord_scale
+            step = rearrange(layer.offset(q), "b k (f c) -> b k f c", c=2) * cfg.coord_scale
+            # the first layer predicts x̂_0 as its anchor plus an offset (it does not start from
+            # the noisy sample: a residual on x_t has to learn the noise back out, which it
+            # does not in a planner's budget); later layers refine the previous layer's x̂_0
+            traj = (self.anchors + step) if i == 0 else traj + step
             layers.append((traj, layer.score(q)[..., 0]))
         return PlanOutput(layers[-1][0], layers[-1][1], tuple(layers))
 

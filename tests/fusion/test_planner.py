@@ -58,18 +58,26 @@ def test_every_parameter_gets_a_gradient(diffusion):
     assert not [n for n, q in p.named_parameters() if q.grad is None or not torch.isfinite(q.grad).all()]
 
 
-def test_a_fresh_planner_returns_its_start_and_the_twin_its_anchors():
-    # the offset heads start at zero: the network is the identity on the trajectory
+def test_a_fresh_planner_returns_its_anchors_whatever_the_noise():
+    # the offset heads start at zero and the first layer's estimate is its anchor
     p = _planner()
-    gen = torch.Generator().manual_seed(3)
-    out = p.plan(**_inputs(), generator=gen)
-    gen = torch.Generator().manual_seed(3)
-    noise = torch.randn((3, 6, 8, 2), generator=gen)
-    sigma = p.schedule.sigma(torch.tensor([p.config.t_trunc]))
-    start = p.anchors + (sigma * noise * p.config.coord_scale).float()
-    assert torch.allclose(out.trajectories, start, atol=1e-4)
+    out = p.plan(**_inputs(), generator=torch.Generator().manual_seed(3))
+    assert torch.allclose(out.trajectories, p.anchors.expand(3, -1, -1, -1), atol=1e-4)
     twin = _planner(diffusion=False).plan(**_inputs())
     assert torch.allclose(twin.trajectories, _planner(False).anchors.expand(3, -1, -1, -1), atol=1e-5)
+
+
+def test_the_first_estimate_is_the_anchor_not_the_noisy_sample():
+    p = _planner()
+    with torch.no_grad():
+        for layer in p.layers:
+            layer.offset[-1].bias.fill_(0.1)  # every layer moves every point by 0.1 x coord_scale
+        x = p.anchors[None].expand(3, -1, -1, -1) / p.config.coord_scale
+        noisy = x + 0.3 * torch.randn(x.shape, generator=torch.Generator().manual_seed(0))
+        out = p.decode(noisy, torch.full((3,), 40), **{k: v for k, v in _inputs().items()})
+    step = 0.1 * p.config.coord_scale
+    assert torch.allclose(out.layers[0][0], p.anchors + step, atol=1e-4)
+    assert torch.allclose(out.layers[1][0], p.anchors + 2 * step, atol=1e-4)
 
 
 def test_every_step_feeds_the_network_the_current_sample(monkeypatch):
@@ -129,8 +137,8 @@ def test_agents_are_a_set_masked_ones_change_nothing_and_scenes_are_independent(
     assert torch.allclose(c.trajectories[[0, 2]], d.trajectories[[0, 2]], atol=1e-5)
 
 
-@pytest.mark.parametrize("diffusion, bound", [(False, 0.5), (True, None)])
-def test_training_learns_to_pick_the_manoeuvre_the_ego_state_announces(diffusion, bound):
+@pytest.mark.parametrize("diffusion", [False, True])
+def test_training_learns_to_pick_the_manoeuvre_the_ego_state_announces(diffusion):
     p = _planner(diffusion)
     futures = _futures()
     ego = torch.zeros(90, 4)
@@ -149,9 +157,37 @@ def test_training_learns_to_pick_the_manoeuvre_the_ego_state_announces(diffusion
         loss.backward()
         opt.step()
     after = (p.plan(bev, tokens, mask, ego, generator=gen).best() - futures).norm(dim=-1).mean()
-    # the twin fits the three manoeuvres; the diffusion planner, which must also remove the
-    # start noise (sigma_50 x 10 m = 1.8 m a point), gets most of the way in this budget
-    assert after < (bound if bound is not None else 0.4 * before), (before, after)
+    assert after < 0.5, (before, after)
+
+
+@pytest.mark.parametrize("diffusion", [False, True])
+def test_training_learns_how_far_the_ego_speed_takes_it(diffusion):
+    # straight plans that differ only in length: the speed's magnitude, not its direction, decides
+    torch.manual_seed(0)
+    speed = torch.tensor([2.0, 8.0, 20.0]).repeat_interleave(20)
+    t = torch.arange(1, 9.0) * 0.5
+    futures = torch.stack([speed[:, None] * t, torch.zeros(60, 8)], -1)
+    cfg = PlannerConfig(bev_channels=4, agent_dim=8, num_anchors=3, hidden_dim=32, diffusion=diffusion)
+    p = TruncatedDiffusionPlanner(cfg, GRID, kmeans_anchors(futures, 3))
+    ego = torch.zeros(60, 4)
+    ego[:, 0] = speed
+    bev, tokens, mask = (
+        torch.zeros(60, 4, 25, 25),
+        torch.zeros(60, 1, 8),
+        torch.zeros(60, 1, dtype=torch.bool),
+    )
+    gen = torch.Generator().manual_seed(0)
+    opt = torch.optim.Adam(p.parameters(), lr=3e-3)
+    for _ in range(100):
+        loss = p.loss(futures, bev, tokens, mask, ego, generator=gen)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    out = p.plan(bev, tokens, mask, ego, generator=gen)
+    assert (
+        out.logits.argmax(-1) == (p.anchors[None, :, -1, 0] - futures[:, None, -1, 0]).abs().argmin(-1)
+    ).all()
+    assert (out.best() - futures).norm(dim=-1).mean() < 1.0
 
 
 def test_bad_inputs_name_the_argument():
