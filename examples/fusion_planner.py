@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mapdiffusion.bench.plan_bench import constant_velocity, score
 from mapdiffusion.data import discover_scenes, split_scenes
 from mapdiffusion.data.planning import PlanningConfig, concatenate_planning, scene_planning_samples
-from mapdiffusion.evaluation.planning_metrics import planning_metrics
 from mapdiffusion.fusion import PlannerConfig, RasterConfig, Rasteriser, kmeans_anchors
 from mapdiffusion.fusion.stack import FusionPlanner, stack_inputs
 
@@ -30,26 +30,6 @@ from mapdiffusion.fusion.stack import FusionPlanner, stack_inputs
 def _samples(refs, count):
     parts = [s for r in refs[:count] if (s := scene_planning_samples(r.load(), PlanningConfig())) is not None]
     return concatenate_planning(parts)
-
-
-def _scores(samples, plans):
-    t = lambda a: torch.as_tensor(a)  # noqa: E731
-    m = planning_metrics(
-        t(plans),
-        t(samples.ego_future),
-        t(samples.ego_history),
-        t(samples.agents_future),
-        t(samples.agents_future_heading),
-        t(samples.agent_size),
-        t(samples.agents_future_mask),
-        t(samples.lanes),
-        t(samples.lane_mask),
-        ego_size=t(samples.ego_size),
-    )
-    l2 = np.linalg.norm(plans - samples.ego_future, axis=-1)
-    out = {k: float(v.mean()) for k, v in m.items()}
-    out.update({f"L2@{s}s": float(l2[:, 2 * s - 1].mean()) for s in (1, 2, 3, 4)})
-    return out
 
 
 def main() -> None:
@@ -89,9 +69,10 @@ def main() -> None:
         inputs = stack_inputs(test, idx, test.gt, test.gt_mask, raster, graph=True)
         plans.append(model.plan(inputs, generator=gen).best().numpy())
     plans = np.concatenate(plans)
-    velocity = test.ego_history[:, -1] - test.ego_history[:, -2]  # m per 0.1 s
-    constant = velocity[:, None] * 5 * np.arange(1, 9)[None, :, None]
-    rows = {"constant velocity": _scores(test, constant), "fusion planner (gt map)": _scores(test, plans)}
+    rows = {
+        "constant velocity": score(test, constant_velocity(test)),
+        "fusion planner (gt map)": score(test, plans),
+    }
     keys = list(next(iter(rows.values())))
     print("| method | " + " | ".join(keys) + " |")
     print("|---" * (len(keys) + 1) + "|")

@@ -25,6 +25,12 @@ def _bench_predict(args) -> None:
     predict_bench.main(args)
 
 
+def _bench_plan(args) -> None:
+    from mapdiffusion.bench import plan_bench
+
+    plan_bench.main(args)
+
+
 def _train_refiner(args) -> None:
     from mapdiffusion.training import FIELD_DOCS, load_train_config, train_refiner
 
@@ -128,6 +134,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="only the map-reliance rows: each predictor fed no map, the ground truth, the online map",
     )
     p.set_defaults(func=_bench_predict)
+    p = sub.add_parser(
+        "bench-plan",
+        help="planning on real maps: the fusion stack on ground-truth, online and refined maps, NAVSIM metrics",
+    )
+    p.add_argument("--data", required=True, help="data root laid out like ../shared/data")
+    p.add_argument(
+        "--test-data", default=None, help="another root of the same layout, scored as split 'extra'"
+    )
+    p.add_argument("--out", required=True, help="output folder (results.json, planning.png, sample cache)")
+    p.add_argument("--quick", action="store_true", help="a small budget (at most 5 minutes)")
+    p.add_argument(
+        "--validate",
+        action="store_true",
+        help="score the WOMD validation scenes instead of the test split (for choosing settings)",
+    )
+    p.set_defaults(func=_bench_plan)
     p = sub.add_parser(
         "train-refiner",
         help="train a refiner on a data folder (simulated online maps) or on paired result files",

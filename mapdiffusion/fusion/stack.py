@@ -44,6 +44,41 @@ def _velocity(history: torch.Tensor, mask: torch.Tensor, dt: float) -> torch.Ten
     )
 
 
+def _batch(samples, idx: np.ndarray, dt: float):
+    s = samples
+    t = lambda a: torch.as_tensor(a[idx])  # noqa: E731
+    ego_hist = t(s.ego_history)
+    a_hist, a_mask = t(s.agents_history), t(s.agents_history_mask)
+    ones = torch.ones(len(idx), ego_hist.shape[1], dtype=torch.bool)
+    agents = torch.cat([ego_hist[:, None], a_hist], 1)
+    heading = torch.cat([t(s.ego_history_heading)[:, None], t(s.agents_history_heading)], 1)
+    amask = torch.cat([ones[:, None], a_mask], 1)
+    size = torch.cat([t(s.ego_size)[:, None], t(s.agent_size)], 1)
+    return agents, heading, amask, size, _velocity(agents, amask, dt)
+
+
+def scene_graphs(
+    samples, idx: np.ndarray, map_points: torch.Tensor, map_mask: torch.Tensor, dt: float = 0.1
+) -> list:
+    """The scene graph of each of samples ``idx`` (the ego first among its agents) on the map
+    ``map_points`` / ``map_mask`` (``(len(idx), N, P, 2)`` / ``(len(idx), N)``, tensors: a refined map
+    keeps its gradient into the graph's node features)."""
+    agents, heading, amask, size, vel = _batch(samples, idx, dt)
+    cls = torch.as_tensor(samples.classes[idx])
+    now = amask[..., -1]
+    return [
+        build_scene_graph(
+            map_points[i][map_mask[i]],
+            cls[i][map_mask[i]],
+            agents[i, now[i], -1],
+            heading[i, now[i], -1],
+            vel[i, now[i]],
+            size[i, now[i]],
+        )
+        for i in range(len(idx))
+    ]
+
+
 def stack_inputs(
     samples,
     idx: np.ndarray,
@@ -59,41 +94,19 @@ def stack_inputs(
     s = samples
     t = lambda a: torch.as_tensor(a[idx])  # noqa: E731
     pts, mask, cls = t(map_points), t(map_mask), t(s.classes)
-    ego_hist = t(s.ego_history)
-    ego_heading = t(s.ego_history_heading)
-    a_hist, a_head, a_mask = t(s.agents_history), t(s.agents_history_heading), t(s.agents_history_mask)
-    b = len(idx)
-    ones = torch.ones(b, ego_hist.shape[1], dtype=torch.bool)
-    agents = torch.cat([ego_hist[:, None], a_hist], 1)
-    heading = torch.cat([ego_heading[:, None], a_head], 1)
-    amask = torch.cat([ones[:, None], a_mask], 1)
-    size = torch.cat([t(s.ego_size)[:, None], t(s.agent_size)], 1)
+    agents, heading, amask, size, vel = _batch(s, idx, dt)
     image = raster(pts, mask, cls, agents, heading, size, amask) if raster is not None else None
-    vel = _velocity(agents, amask, dt)  # (B, 1 + A, 2)
-    now = amask[..., -1]
-    graphs = None
-    if graph:
-        graphs = batch_graphs(
-            [
-                build_scene_graph(
-                    pts[i][mask[i]],
-                    cls[i][mask[i]],
-                    agents[i, now[i], -1],
-                    heading[i, now[i], -1],
-                    vel[i, now[i]],
-                    size[i, now[i]],
-                )
-                for i in range(b)
-            ]
-        )
-    pos, yaw = a_hist[:, :, -1], a_head[:, :, -1]
+    graphs = batch_graphs(scene_graphs(s, idx, pts, mask, dt)) if graph else None
+    a_mask = amask[:, 1:]
+    pos, yaw = agents[:, 1:, -1], heading[:, 1:, -1]
     tokens = (
         torch.cat([pos, yaw.cos()[..., None], yaw.sin()[..., None], vel[:, 1:], t(s.agent_size)], -1)
         / TOKEN_SCALE
     )
     tokens = tokens.masked_fill(~a_mask[..., -1:].expand_as(tokens), 0.0)
+    ego_hist = agents[:, 0]
     v_now = vel[:, 0]
-    v_before = torch.where(ones[:, 2:3], (ego_hist[:, -2] - ego_hist[:, -3]) / dt, torch.zeros_like(v_now))
+    v_before = (ego_hist[:, -2] - ego_hist[:, -3]) / dt
     ego_state = torch.cat([v_now, (v_now - v_before) / dt], -1)
     return StackInputs(image, graphs, tokens, a_mask[..., -1], ego_state)
 
