@@ -180,9 +180,11 @@ class TruncatedDiffusionPlanner(nn.Module):
         self.schedule = NoiseSchedule(num_train_timesteps=cfg.num_train_timesteps)
         self.truncation = Truncation(cfg.t_trunc, cfg.num_train_timesteps)
         h = cfg.hidden_dim
+        # no LayerNorm on the raw inputs: it normalises away their magnitude (how far a
+        # trajectory reaches, how fast the ego goes), which is what the plan depends on
         self.traj_in = nn.Sequential(nn.Linear(2 * cfg.future_steps, h), nn.ReLU(), nn.Linear(h, h))
         self.time_in = nn.Sequential(nn.Linear(h, h), nn.SiLU(), nn.Linear(h, h))
-        self.ego_in = nn.Sequential(nn.Linear(cfg.ego_dim, h), nn.LayerNorm(h), nn.ReLU(), nn.Linear(h, h))
+        self.ego_in = nn.Sequential(nn.Linear(cfg.ego_dim, h), nn.ReLU(), nn.Linear(h, h))
         self.layers = nn.ModuleList(_CascadeLayer(cfg) for _ in range(cfg.num_layers))
 
     # ------------------------------------------------------------------ decoder

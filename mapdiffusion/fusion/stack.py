@@ -5,7 +5,8 @@
 batch of :class:`~mapdiffusion.data.planning.PlanningSamples` and one map (the ground truth, an
 online map, or an online map refined by ``MapDiffusion`` first) into the raster, the graph, the
 agent tokens and the ego state. Agents are tokens of ``[x, y, cos ψ, sin ψ, vx, vy, length,
-width] / scale`` now; the ego state is its velocity and acceleration now (m/s, m/s²).
+width] / scale`` now; the ego state is its velocity now and its acceleration over the last
+0.5 s, ``[vx, vy, ax, ay] / EGO_SCALE`` (m/s, m/s²).
 """
 
 from __future__ import annotations
@@ -23,6 +24,9 @@ from mapdiffusion.fusion.scene_graph import batch_graphs, build_scene_graph
 
 AGENT_TOKEN = 8
 TOKEN_SCALE = torch.tensor([10.0, 10.0, 1.0, 1.0, 10.0, 10.0, 5.0, 5.0])
+EGO_SCALE = torch.tensor([10.0, 10.0, 5.0, 5.0])
+"""The ego state ``[vx, vy, ax, ay]`` (m/s, m/s²) is divided by this."""
+ACC_STEPS = 5
 
 
 @dataclass
@@ -106,8 +110,9 @@ def stack_inputs(
     tokens = tokens.masked_fill(~a_mask[..., -1:].expand_as(tokens), 0.0)
     ego_hist = agents[:, 0]
     v_now = vel[:, 0]
-    v_before = (ego_hist[:, -2] - ego_hist[:, -3]) / dt
-    ego_state = torch.cat([v_now, (v_now - v_before) / dt], -1)
+    back = min(ACC_STEPS, ego_hist.shape[1] - 2)  # acceleration over 0.5 s: a 0.1 s one is noise
+    v_before = (ego_hist[:, -1 - back] - ego_hist[:, -2 - back]) / dt
+    ego_state = torch.cat([v_now, (v_now - v_before) / (back * dt)], -1) / EGO_SCALE
     return StackInputs(image, graphs, tokens, a_mask[..., -1], ego_state)
 
 

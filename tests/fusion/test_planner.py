@@ -164,7 +164,7 @@ def test_training_learns_to_pick_the_manoeuvre_the_ego_state_announces(diffusion
 def test_training_learns_how_far_the_ego_speed_takes_it(diffusion):
     # straight plans that differ only in length: the speed's magnitude, not its direction, decides
     torch.manual_seed(0)
-    speed = torch.tensor([2.0, 8.0, 20.0]).repeat_interleave(20)
+    speed = torch.tensor([10.0, 20.0, 30.0]).repeat_interleave(20)
     t = torch.arange(1, 9.0) * 0.5
     futures = torch.stack([speed[:, None] * t, torch.zeros(60, 8)], -1)
     cfg = PlannerConfig(bev_channels=4, agent_dim=8, num_anchors=3, hidden_dim=32, diffusion=diffusion)

@@ -68,7 +68,11 @@ def test_the_stack_trains_jointly_and_each_branch_can_be_left_out(use_raster, us
         and inputs.agent_mask[:, 0].all()
         and not inputs.agent_mask[:, 1:].any()
     )
-    assert torch.allclose(inputs.ego_state[:, 0], torch.tensor(5.0), atol=1e-3)  # 5 m/s ahead
+    # 5 m/s ahead, no acceleration, in units of EGO_SCALE
+    from mapdiffusion.fusion.stack import EGO_SCALE
+
+    expected = torch.tensor([5.0, 0.0, 0.0, 0.0]) / EGO_SCALE
+    assert torch.allclose(inputs.ego_state, expected.expand_as(inputs.ego_state), atol=1e-3)
     model.loss(inputs, torch.as_tensor(s.ego_future[idx])).backward()
     assert not [n for n, p in model.named_parameters() if p.grad is None]
     plan = model.plan(inputs)
