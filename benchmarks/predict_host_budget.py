@@ -43,9 +43,6 @@ def main() -> None:
     parser.add_argument("--ema", type=float, default=0.0)
     parser.add_argument("--mirror", action="store_true")
     parser.add_argument("--decoder", choices=("regress", "targets"), default="regress")
-    parser.add_argument(
-        "--refine-targets", action="store_true", help="the target decoder's second offset stage"
-    )
     parser.add_argument("--seeds", default="0", help="comma-separated")
     parser.add_argument("--maps", default="none,gt,online", help="comma-separated, of none, gt, online")
     parser.add_argument(
@@ -75,7 +72,6 @@ def main() -> None:
         ema=args.ema,
         mirror=args.mirror,
         decoder=args.decoder,
-        refine_targets=args.refine_targets,
     )
     print(settings)
     results: dict[str, list[dict]] = {}

@@ -125,7 +125,6 @@ class TrainSettings:
         decoder: the host's decoder, ``"regress"`` or ``"targets"`` (map-anchored end points,
             :mod:`mapdiffusion.models.target_decoder`; VectorNet's candidates are its centreline
             rows).
-        refine_targets: with ``"targets"``, the decoder's second offset stage.
         ema: decay of an exponential moving average of the weights, evaluated in their place
             (0: the last weights).
         mirror: train on each batch mirrored left-right with probability 1/2 (y, headings and the
@@ -143,7 +142,6 @@ class TrainSettings:
     diffusion_weight: float = 10.0
     pl2pl_radius: float = 15.0
     decoder: str = "regress"
-    refine_targets: bool = False
     ema: float = 0.0
     mirror: bool = False
 
@@ -211,7 +209,6 @@ def build(variant: Variant, pset: PredictionSet, settings: TrainSettings, seed: 
                 hidden_dim=settings.hidden_dim,
                 pl2pl_radius=settings.pl2pl_radius,
                 decoder=settings.decoder,
-                refine_targets=settings.refine_targets,
             )
         )
         refiner = None
@@ -242,7 +239,6 @@ def build(variant: Variant, pset: PredictionSet, settings: TrainSettings, seed: 
             hidden_dim=settings.hidden_dim,
             decoder=settings.decoder,
             centreline_column=4 + int(ElementClass.CENTERLINE) if settings.decoder == "targets" else None,
-            refine_targets=settings.refine_targets,
         )
     )
     refiner = None

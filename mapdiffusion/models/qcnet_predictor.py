@@ -66,8 +66,6 @@ class QCNetPredictorConfig:
         decoder: ``"regress"`` (mode queries regress the paths) or ``"targets"`` (map-anchored
             end points, :class:`~mapdiffusion.models.target_decoder.TargetDecoder`).
         nms_radius: with ``"targets"``, kept end points are at least this far apart (m).
-        refine_targets: with ``"targets"``, a second offset stage moves each kept end point
-            (``TargetDecoder(refine=True)``).
     """
 
     history_steps: int = 20
@@ -84,7 +82,6 @@ class QCNetPredictorConfig:
     dropout: float = 0.0
     decoder: str = "regress"
     nms_radius: float = 2.0
-    refine_targets: bool = False
 
     def __post_init__(self) -> None:
         if self.decoder not in DECODERS:
@@ -138,12 +135,7 @@ class QCNetPredictor(nn.Module):
         if config.decoder == "targets":
             self._centreline_type = int(dataset_vocabulary(config.dataset).point_type["CENTERLINE"])
             self.targets = TargetDecoder(
-                h,
-                config.future_steps,
-                config.num_modes,
-                config.num_freq_bands,
-                nms_radius=config.nms_radius,
-                refine=config.refine_targets,
+                h, config.future_steps, config.num_modes, config.num_freq_bands, nms_radius=config.nms_radius
             )
             for module in (self.step_emb, self.a2m):
                 module.apply(weight_init)

@@ -165,12 +165,6 @@ class TargetDecoder(nn.Module):
             over [-90°, 90°].
         nms_radius: kept targets are at least this far apart (m) while enough remain.
         context_dim: width of the agent context (``hidden_dim`` when None).
-        refine: a second offset stage: each kept target moves by an offset regressed from
-            ``[agent feature, target]`` before its path is completed, trained by the
-            winner-takes-all loss through the path's end and by a Huber loss of the labelled
-            candidate's refined target. Where the candidates are sparse (a
-            long horizon's grid, or past the end of the map crop) the first offset alone has to
-            reach across a whole grid cell.
     """
 
     def __init__(
@@ -185,7 +179,6 @@ class TargetDecoder(nn.Module):
         min_reach: float = 2.0,
         nms_radius: float = 2.0,
         context_dim: int | None = None,
-        refine: bool = False,
     ) -> None:
         super().__init__()
         if grid_radii * grid_angles < num_modes:
@@ -207,10 +200,6 @@ class TargetDecoder(nn.Module):
         self.complete = _mlp(ctx + h, h, 2 * future_steps)
         for module in (self.kind_emb, self.score, self.complete):
             module.apply(weight_init)
-        self.refine_emb = FourierEmbedding(2, h, num_freq_bands) if refine else None
-        self.refine = _mlp(ctx + h, h, 2) if refine else None
-        if self.refine is not None:
-            self.refine.apply(weight_init)
 
     def grid(self, last_step: torch.Tensor) -> Candidates:
         """The fixed polar grid of every scene (see the module docstring), in the agent's frame.
@@ -278,9 +267,7 @@ class TargetDecoder(nn.Module):
         picks = self._select(targets.detach(), logits.detach())  # (B, K)
         arange = torch.arange(b, device=context.device)[:, None]
         chosen = targets[arange, picks]  # (B, K, 2)
-        per_mode = repeat(context, "b h -> b k h", k=self.num_modes)
-        chosen = self.refined(per_mode, chosen)
-        trajectories = self.completion(per_mode, chosen)
+        trajectories = self.completion(repeat(context, "b h -> b k h", k=self.num_modes), chosen)
         return TargetPrediction(
             trajectories,
             logits[arange, picks],
@@ -290,13 +277,6 @@ class TargetDecoder(nn.Module):
             candidate_logits=logits,
             candidate_offsets=offsets,
         )
-
-    def refined(self, context: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """``target`` ``(..., 2)`` (m) moved by the second offset stage (as it is without one)."""
-        if self.refine is None:
-            return target
-        emb = self.refine_emb(continuous_inputs=rearrange(target, "... c -> (...) c"), categorical_embs=None)
-        return target + self.refine(torch.cat([context, emb.reshape(*target.shape[:-1], -1)], -1))
 
     def completion(self, context: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Paths ``(..., F, 2)`` from the origin that end on ``target`` ``(..., 2)`` (m)."""
@@ -352,9 +332,6 @@ class TargetDecoder(nn.Module):
         arange = torch.arange(b, device=future.device)
         target = prediction.candidates[arange, label] + prediction.candidate_offsets[arange, label]
         offset = F.huber_loss(target, end, reduction="none", delta=1.0).sum(-1)
-        if self.refine is not None:  # the second stage, from the labelled candidate's target
-            second = self.refined(prediction.context, target)
-            offset = offset + F.huber_loss(second, end, reduction="none", delta=1.0).sum(-1)
         path = self.completion(prediction.context, end)
         teacher = F.huber_loss(path, future, reduction="none", delta=1.0).sum(-1)
         teacher = (teacher * valid).sum(-1) / valid.sum(-1).clamp(min=1)

@@ -52,8 +52,6 @@ class VectorNetPredictorConfig:
         centreline_column: with ``"targets"``, the map-row attribute column (an index into the
             row, ``>= 4``) that is above 0.5 on lane-centreline rows, e.g. a class one-hot's.
         nms_radius: with ``"targets"``, kept end points are at least this far apart (m).
-        refine_targets: with ``"targets"``, a second offset stage moves each kept end point
-            (``TargetDecoder(refine=True)``).
     """
 
     map_vector_dim: int
@@ -68,7 +66,6 @@ class VectorNetPredictorConfig:
     decoder: str = "regress"
     centreline_column: int | None = None
     nms_radius: float = 2.0
-    refine_targets: bool = False
 
     def __post_init__(self) -> None:
         if self.decoder not in ("regress", "targets"):
@@ -133,13 +130,7 @@ class VectorNetPredictor(nn.Module):
             from mapdiffusion.models.target_decoder import TargetDecoder
 
             self.targets = TargetDecoder(
-                h,
-                config.future_steps,
-                config.num_modes,
-                4,
-                nms_radius=config.nms_radius,
-                context_dim=2 * h,
-                refine=config.refine_targets,
+                h, config.future_steps, config.num_modes, 4, nms_radius=config.nms_radius, context_dim=2 * h
             )
             return
         out = config.num_modes * (2 * config.future_steps + 1)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -55,10 +54,8 @@ def model():
     return QCNetPredictor(CFG).eval()
 
 
-@pytest.mark.parametrize("refine", [False, True])
-def test_every_parameter_gets_a_gradient_from_both_losses(refine):
-    torch.manual_seed(0)
-    model = QCNetPredictor(dataclasses.replace(CFG, refine_targets=refine))
+def test_every_parameter_gets_a_gradient_from_both_losses(model):
+    model.train()
     inputs = _inputs([_scene(), map_to_heterodata([], []), _scene(5.0)])
     out = model(**inputs)
     assert out.trajectories.shape == (3, 4, 8, 2) and out.logits.shape == (3, 4)
@@ -102,25 +99,6 @@ def test_paths_end_on_their_targets_and_targets_are_apart(model):
     assert torch.equal(out.logits[:, 0], logits.max(-1).values)
 
 
-def test_the_second_offset_stage_moves_each_kept_target_by_its_own_offset():
-    torch.manual_seed(0)
-    model = QCNetPredictor(dataclasses.replace(CFG, refine_targets=True)).eval()
-    with torch.no_grad():
-        out = model(**_inputs([_scene(), _scene(4.0)]))
-        b = torch.arange(2)[:, None]
-        targets = out.candidates + out.candidate_offsets
-        picked = torch.stack(
-            [(out.candidate_logits[i, None] == out.logits[i, :, None]).float().argmax(-1) for i in range(2)]
-        )
-        first = targets[b, picked]  # (B, K, 2) the first stage's targets
-        dec = model.targets
-        emb = dec.refine_emb(continuous_inputs=first.reshape(-1, 2), categorical_embs=None).reshape(2, 4, -1)
-        context = out.context[:, None].expand(-1, 4, -1)
-        shift = dec.refine(torch.cat([context, emb], -1))
-    assert shift.abs().max() > 1e-4  # the stage moves the targets
-    assert torch.allclose(out.trajectories[:, :, -1], first + shift, atol=1e-5)
-
-
 def test_selection_skips_near_targets_then_falls_back_to_the_next_best():
     dec = TargetDecoder(8, 4, num_modes=3, num_freq_bands=2, grid_radii=1, grid_angles=3, nms_radius=1.0)
     targets = torch.tensor([[[0.0, 0.0], [0.5, 0.0], [5.0, 0.0], [0.2, 0.1]]])
@@ -162,10 +140,9 @@ def test_the_auxiliary_loss_labels_the_nearest_candidate_and_skips_scenes_withou
     assert torch.allclose(one, single)
 
 
-@pytest.mark.parametrize("refine", [False, True])
-def test_training_on_a_turn_puts_a_mode_on_the_turning_lane(refine):
+def test_training_on_a_turn_puts_a_mode_on_the_turning_lane():
     torch.manual_seed(0)
-    model = QCNetPredictor(dataclasses.replace(CFG, refine_targets=refine))
+    model = QCNetPredictor(CFG)
     scene = map_to_heterodata([_lane(0.0, 8.0), _lane(0.0, -8.0)], [3, 3])
     inputs = _inputs([scene] * 4)
     x = torch.linspace(3.0, 24.0, 8)
