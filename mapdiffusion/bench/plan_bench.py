@@ -116,7 +116,7 @@ class PlanBenchConfig:
     """
 
     seeds: tuple[int, ...] = (0, 1, 2)
-    steps: int = 300
+    steps: int = 500
     batch_size: int = 32
     lr: float = 1e-3
     hidden_dim: int = 32
