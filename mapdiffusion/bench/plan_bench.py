@@ -282,6 +282,12 @@ def score(samples: PlanningSamples, plans: np.ndarray) -> dict[str, float]:
         t(samples.lanes),
         t(samples.lane_mask),
         ego_size=t(samples.ego_size),
+        lights=(
+            t(samples.light_stop),
+            t(samples.light_heading),
+            t(samples.light_red),
+            t(samples.light_mask),
+        ),
     )
     out = {k.upper(): float(v.float().mean()) for k, v in m.items()}
     l2 = np.linalg.norm(plans - samples.ego_future, axis=-1)

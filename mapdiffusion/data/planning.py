@@ -18,7 +18,11 @@ Shapes (S samples, A agent slots, H history rows, F future steps, N / L element 
     agents_history ``(S, A, H, 2)``, agents_history_heading / _mask ``(S, A, H)``;
     agents_future ``(S, A, F + 1, 2)`` (now first), agents_future_heading / _mask ``(S, A, F + 1)``;
     agent_size ``(S, A, 2)``, agent_type ``(S, A)``; gt ``(S, N, P, 2)``, gt_mask / classes ``(S, N)``;
-    lanes ``(S, L, P, 2)``, lane_mask ``(S, L)``.
+    lanes ``(S, L, P, 2)``, lane_mask ``(S, L)``;
+    light_stop ``(S, G, 2)`` m, light_heading ``(S, G)`` rad, light_red ``(S, G, F)``, light_mask
+    ``(S, G)``: the ``G`` nearest signal-controlled lanes' stop points, the lane's direction there,
+    and whether the light is red (``STOP`` or ``ARROW_STOP``) at each plan step (all masked where the
+    data has no light states).
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ import numpy as np
 
 from mapdiffusion.data.patches import PatchConfig, stack_patches
 from mapdiffusion.data.sampling import PoseSampler, patches_at
-from mapdiffusion.data.schema import VEHICLE_TYPES, AgentType, ElementClass, Scene
+from mapdiffusion.data.schema import VEHICLE_TYPES, AgentType, ElementClass, Scene, SignalState
 from mapdiffusion.geometry import to_local, wrap_angle
 
 
@@ -58,6 +62,8 @@ class PlanningConfig:
         lane_patch: the centreline crop the metrics read.
         sampler: which ego poses are taken (moving vehicles).
         max_per_scene: a seeded subset of each scene's poses (None: all).
+        max_lights: ``G``, the nearest signal-controlled stop points kept (within
+            ``agent_radius`` + the plan's reach of 100 m).
     """
 
     history_steps: int = 20
@@ -71,9 +77,10 @@ class PlanningConfig:
         default_factory=lambda: PoseSampler(stride=10, min_speed=2.0, agent_types=VEHICLE_TYPES)
     )
     max_per_scene: int | None = None
+    max_lights: int = 8
 
     def __post_init__(self) -> None:
-        for name in ("history_steps", "future_steps", "future_stride", "max_agents"):
+        for name in ("history_steps", "future_steps", "future_stride", "max_agents", "max_lights"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.agent_radius <= 0:
@@ -101,6 +108,10 @@ class PlanningSamples:
     classes: np.ndarray
     lanes: np.ndarray
     lane_mask: np.ndarray
+    light_stop: np.ndarray
+    light_heading: np.ndarray
+    light_red: np.ndarray
+    light_mask: np.ndarray
     scenes: np.ndarray
 
     def __len__(self) -> int:
@@ -123,6 +134,37 @@ def _size(size: np.ndarray, types: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(out) & (out > 0), out, fill)
 
 
+RED = (int(SignalState.STOP), int(SignalState.ARROW_STOP))
+"""Signal states a plan must not cross the stop line in."""
+
+
+def _light_geometry(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Stop points ``(L, 2)``, the controlled lane's direction there ``(L,)`` and red ``(L, T)``.
+
+    The direction is that of the lane element with the light's id (its segment nearest the stop
+    point); a light whose lane is not in the map is left out. None without light states.
+    """
+    lights = scene.traffic_lights
+    if lights is None or not len(lights.lane_ids) or scene.map.element_ids is None:
+        return None
+    index = {str(e): i for i, e in enumerate(scene.map.element_ids)}
+    stops, directions, reds = [], [], []
+    for k, lane_id in enumerate(lights.lane_ids):
+        i = index.get(str(lane_id))
+        if i is None or len(scene.map.elements[i]) < 2:
+            continue
+        pts = np.asarray(scene.map.elements[i], np.float64)[:, :2]
+        seg = np.diff(pts, axis=0)
+        mid = pts[:-1] + seg / 2
+        j = int(np.argmin(np.linalg.norm(mid - lights.stop_point[k], axis=-1)))
+        stops.append(lights.stop_point[k])
+        directions.append(np.arctan2(seg[j, 1], seg[j, 0]))
+        reds.append(np.isin(lights.state[k], RED))
+    if not stops:
+        return None
+    return np.asarray(stops), np.asarray(directions), np.asarray(reds)
+
+
 def scene_planning_samples(scene: Scene, config: PlanningConfig, seed: int = 0) -> PlanningSamples | None:
     """The planning samples of one scene (None when it has none).
 
@@ -143,6 +185,7 @@ def scene_planning_samples(scene: Scene, config: PlanningConfig, seed: int = 0) 
         poses = [poses[k] for k in keep]
     if not poses:
         return None
+    lights = _light_geometry(scene)
     patches = patches_at(scene, poses, config.patch)
     lanes = patches_at(scene, poses, config.lane_patch)
     rows = []
@@ -178,6 +221,17 @@ def scene_planning_samples(scene: Scene, config: PlanningConfig, seed: int = 0) 
             afh[i] = np.where(afm[i], wrap_angle(tracks.heading[j, fut_t] - pose.heading), 0.0)
             asz[i] = sizes[j]
             aty[i] = int(tracks.type[j])
+        g = config.max_lights
+        ls, lh, lr, lm = np.zeros((g, 2)), np.zeros(g), np.zeros((g, fut), bool), np.zeros(g, bool)
+        if lights is not None:
+            stop, direction, red = lights
+            d = np.linalg.norm(stop - pose.origin, axis=-1)
+            chosen = np.argsort(d)[: min(g, int((d <= config.agent_radius + 100.0).sum()))]
+            n_l = len(chosen)
+            ls[:n_l] = local(stop[chosen])
+            lh[:n_l] = wrap_angle(direction[chosen] - pose.heading)
+            lr[:n_l] = red[chosen][:, fut_t[1:]]
+            lm[:n_l] = True
         rows.append(
             (
                 local(tracks.position[a, hist_t]),
@@ -192,6 +246,10 @@ def scene_planning_samples(scene: Scene, config: PlanningConfig, seed: int = 0) 
                 afm,
                 asz,
                 aty,
+                ls,
+                lh,
+                lr,
+                lm,
             )
         )
     cols = [np.stack(c) for c in zip(*rows)]
@@ -215,6 +273,10 @@ def scene_planning_samples(scene: Scene, config: PlanningConfig, seed: int = 0) 
         classes=np.where(batch.mask, batch.classes, 0),
         lanes=f32(lane_batch.points),
         lane_mask=lane_batch.mask,
+        light_stop=f32(cols[12]),
+        light_heading=f32(cols[13]),
+        light_red=cols[14],
+        light_mask=cols[15],
         scenes=np.full(len(poses), scene.name),
     )
 

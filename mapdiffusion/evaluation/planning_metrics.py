@@ -26,8 +26,15 @@ The definitions and constants follow NAVSIM v2 (autonomousvision/navsim; the fil
   the speed of its first plan interval; an overlap at t = 0 is classified like any other.
   TTC ignores an agent from the first hit that is no infraction on, and the agents NC ignored.
 * **A scene without lanes** scores DAC = LK = 0 (no point is drivable); leave such scenes out.
-* **Left out**: traffic-light compliance (the samples carry no light states; TLC = 1) and
-  extended comfort (it compares consecutive frames' plans; its weight is dropped, as NAVSIM does
+* **Traffic lights** (where the data has their states: WOMD): TLC is 0 when the ego's centre
+  crosses a red light's stop line forwards (along the controlled lane's direction) during a plan
+  step in which the light is red (NAVSIM: the ego polygon meets a lane connector with a red
+  light). The stop line is ``STOP_LINE_HALF_WIDTH_M`` to each side of the stop point, across the
+  lane; an ego already past the line at t = 0 does not cross it. Without light states TLC = 1.
+  The logged WOMD futures themselves cross a red line in 3 of 714 samples (60 scenes; a right
+  turn on red is legal there after a stop); NAVSIM's human filter, which would excuse them, is
+  not applied.
+* **Left out**: extended comfort (it compares consecutive frames' plans; its weight is dropped, as NAVSIM does
   for a frame without a neighbour). The human-penalty filter is not applied.
 
 ``EPDMS = NC · DAC · DDC · TLC · (5·EP + 5·TTC + 2·LK + 2·HC) / 14``.
@@ -68,6 +75,7 @@ MAX_ABS_YAW_RATE = 0.95
 MAX_ABS_YAW_ACCEL = 1.93
 HISTORY_COMFORT_S = 1.5  # metric_cache_processor get_ego_past_trajectory(0, 1.5)
 SIM_DT = 0.1
+STOP_LINE_HALF_WIDTH_M = 2.0  # half a lane's width: the data give a stop point, not a line
 
 
 @dataclass(frozen=True)
@@ -206,6 +214,41 @@ def comfort(xy: torch.Tensor, dt: float) -> torch.Tensor:
     return ok.to(xy.dtype)
 
 
+def red_light_crossed(
+    plan: torch.Tensor, stop: torch.Tensor, heading: torch.Tensor, red: torch.Tensor, mask: torch.Tensor
+) -> torch.Tensor:
+    """``(B,)`` True where the ego's centre crosses a red light's stop line forwards.
+
+    The path is the origin then the plan's points; step ``k`` is the segment into point ``k``.
+    A stop line runs across its lane at the stop point, ``STOP_LINE_HALF_WIDTH_M`` to each side.
+
+    Shapes:
+        plan ``(B, F, 2)`` m; stop ``(B, G, 2)`` m, heading ``(B, G)`` rad (the controlled lane's
+        direction at the stop point), red ``(B, G, F)`` bool (red during each plan step), mask
+        ``(B, G)`` bool (real lights).
+
+    Raises:
+        ValueError: shapes that do not agree.
+    """
+    b, f, _ = plan.shape
+    g = stop.shape[1] if stop.dim() == 3 else -1
+    if stop.shape != (b, g, 2) or heading.shape != (b, g) or red.shape != (b, g, f) or mask.shape != (b, g):
+        raise ValueError(
+            f"lights must be stop ({b}, G, 2), heading ({b}, G), red ({b}, G, {f}) and mask ({b}, G), got "
+            f"{tuple(stop.shape)}, {tuple(heading.shape)}, {tuple(red.shape)}, {tuple(mask.shape)}"
+        )
+    path = torch.cat([plan.new_zeros(b, 1, 2), plan], 1)[:, None]  # (B, 1, F + 1, 2)
+    rel = path - stop[:, :, None].to(plan.dtype)
+    c, s_ = heading.cos()[..., None].to(plan.dtype), heading.sin()[..., None].to(plan.dtype)
+    along = c * rel[..., 0] + s_ * rel[..., 1]  # (B, G, F + 1)
+    across = -s_ * rel[..., 0] + c * rel[..., 1]
+    a0, a1, y0, y1 = along[..., :-1], along[..., 1:], across[..., :-1], across[..., 1:]
+    forwards = (a0 < 0) & (a1 >= 0)
+    share = (-a0 / (a1 - a0).where(forwards, torch.ones_like(a1))).clamp(0, 1)
+    on_line = (y0 + share * (y1 - y0)).abs() <= STOP_LINE_HALF_WIDTH_M
+    return (forwards & on_line & red.bool() & mask.bool()[..., None]).flatten(1).any(-1)
+
+
 def planning_metrics(
     plan: torch.Tensor,
     reference: torch.Tensor,
@@ -218,6 +261,7 @@ def planning_metrics(
     lane_mask: torch.Tensor,
     config: PlanningMetricsConfig | None = None,
     ego_size: torch.Tensor | None = None,
+    lights: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
 ) -> dict[str, torch.Tensor]:
     """Per-scene NC, DAC, DDC, TLC, EP, TTC, LK, HC and EPDMS (see the module docstring).
 
@@ -229,6 +273,8 @@ def planning_metrics(
             agent_size (length, width; m), agent_mask (observed).
         lanes: lane centrelines (m), lane_mask: real lanes.
         ego_size: ``(B, 2)`` (length, width) of the ego (m); ``config.ego_size`` when None.
+        lights: ``(stop, heading, red, mask)``, the traffic lights for TLC (see
+            :func:`red_light_crossed`); TLC = 1 when None.
 
     Shapes:
         plan / reference ``(B, F, 2)``; history ``(B, H + 1, 2)``; agents ``(B, A, F + 1, 2)``,
@@ -371,7 +417,7 @@ def planning_metrics(
     past = history.flip(1)[:, ::every].flip(1)[:, -(round(HISTORY_COMFORT_S / cfg.dt) + 1) :]
     hc = comfort(torch.cat([past[:, :-1], zero, plan], 1), cfg.dt)
 
-    tlc = torch.ones_like(nc)
+    tlc = torch.ones_like(nc) if lights is None else (~red_light_crossed(plan, *lights)).to(plan.dtype)
     weighted = (WEIGHTS["ep"] * ep + WEIGHTS["ttc"] * ttc + WEIGHTS["lk"] * lk + WEIGHTS["hc"] * hc) / sum(
         WEIGHTS.values()
     )

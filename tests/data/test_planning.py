@@ -118,3 +118,27 @@ def test_real_scenes_give_samples(shared_data):
     assert s is not None and len(s) > 0
     assert np.median(s.ego_future[:, -1, 0]) > 5.0 and np.median(np.abs(s.ego_future[:, -1, 1])) < 3.0
     assert s.agents_future_mask.any()
+
+
+def test_traffic_lights_are_in_the_ego_frame_on_the_plan_steps():
+    import dataclasses
+
+    from mapdiffusion.data.schema import SignalState, TrafficLights
+
+    scene = _scene()
+    stop = 100.0 + 50.0 * D  # on the centreline, ahead
+    state = np.full((1, scene.tracks.num_steps), int(SignalState.GO))
+    state[0, 40:] = int(SignalState.STOP)
+    lights = TrafficLights(lane_ids=["lane"], state=state, stop_point=stop[None])
+    lit = Scene(dataclasses.replace(scene.map, element_ids=["lane", "divider"]), scene.tracks, "toy", lights)
+    s = scene_planning_samples(lit, CFG)
+    i = int(np.flatnonzero(np.abs(s.ego_history[:, 0, 1]) < 1e-3)[0])  # an ego-track sample
+    assert s.light_mask[i, 0] and not s.light_mask[i, 1:].any()
+    # the ego drives along the lane at 5 m/s from (100, 100) + 5 t D: the stop point is 50 - 5 t ahead
+    t_now = 20 + i * CFG.sampler.stride  # the pose's log step (stride 1, the ego track's poses first)
+    assert np.allclose(s.light_stop[i, 0], [50.0 - 5.0 * t_now * 0.1, 0.0], atol=1e-3)
+    assert abs(s.light_heading[i, 0]) < 1e-5
+    steps = t_now + 5 * np.arange(1, 9)
+    np.testing.assert_array_equal(s.light_red[i, 0], steps >= 40)
+    # without light states (or without element ids) every light slot is masked
+    assert not scene_planning_samples(scene, CFG).light_mask.any()

@@ -5,7 +5,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-from mapdiffusion.evaluation.planning_metrics import boxes_overlap, comfort, planning_metrics
+from mapdiffusion.evaluation.planning_metrics import (
+    boxes_overlap,
+    comfort,
+    planning_metrics,
+    red_light_crossed,
+)
 
 T = torch.arange(1, 9) * 0.5  # the plan's times (s)
 
@@ -26,7 +31,7 @@ def _straight(speed=10.0, y=0.0):
     return torch.stack([speed * T, torch.full_like(T, y)], -1)[None]
 
 
-def _score(plan, reference=None, agents=None, lanes=None, history=None):
+def _score(plan, reference=None, agents=None, lanes=None, history=None, lights=None):
     lanes, lane_mask = lanes if lanes is not None else _lanes((0.0, 1), (3.5, 1))
     if agents is None:
         agents = dict(
@@ -43,6 +48,7 @@ def _score(plan, reference=None, agents=None, lanes=None, history=None):
             _history() if history is None else history,
             lanes=lanes,
             lane_mask=lane_mask,
+            lights=lights,
             **agents,
         ).items()
     }
@@ -194,3 +200,30 @@ def test_plan_steps_must_divide_into_the_simulation_step():
             lane_mask=_lanes((0.0, 1))[1],
             config=PlanningMetricsConfig(dt=0.25),
         )
+
+
+def _light(x=20.0, y=0.0, heading=0.0, red_from=0):
+    """One light whose stop point is at (x, y) on a lane heading ``heading``, red from plan step ``red_from``."""
+    red = torch.zeros(1, 1, 8, dtype=torch.bool)
+    red[..., red_from:] = True
+    return (torch.tensor([[[x, y]]]), torch.tensor([[heading]]), red, torch.ones(1, 1, dtype=torch.bool))
+
+
+def test_running_a_red_light_fails_tlc_and_everything_else_does_not():
+    # 10 m/s straight on: the stop line at x = 20 m is crossed during the fourth step (1.5-2 s)
+    got = _score(_straight(), lights=_light())
+    assert got["tlc"] == 0.0 and got["epdms"] == 0.0 and got["nc"] == 1.0
+    assert _score(_straight(), lights=_light(red_from=4))["tlc"] == 1.0  # green while crossing
+    assert _score(_straight(), lights=_light(red_from=3))["tlc"] == 0.0
+    assert _score(_straight(), lights=_light(heading=torch.pi))["tlc"] == 1.0  # the other direction
+    assert _score(_straight(), lights=_light(y=3.5))["tlc"] == 1.0  # the next lane's light
+    assert _score(_straight(), lights=_light(x=-3.0))["tlc"] == 1.0  # already past it
+    stop = torch.stack([torch.clamp(10.0 * T, max=18.0), torch.zeros_like(T)], -1)[None]
+    assert _score(stop, lights=_light())["tlc"] == 1.0  # stops before the line
+    assert _score(_straight())["tlc"] == 1.0  # no light states: TLC = 1
+
+
+def test_red_light_lights_must_agree_in_shape():
+    stop, heading, red, mask = _light()
+    with pytest.raises(ValueError, match=r"lights must be stop \(1, G, 2\)"):
+        red_light_crossed(_straight(), stop, heading, red[..., :5], mask)
