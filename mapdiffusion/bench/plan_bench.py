@@ -37,7 +37,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mapdiffusion.bench.predict_data import _cache_key, _load_or_build
+from mapdiffusion.bench.predict_data import _cache_key, _load_or_build, online_maps
 from mapdiffusion.data import discover_scenes, split_scenes
 from mapdiffusion.data.planning import (
     PlanningConfig,
@@ -45,8 +45,10 @@ from mapdiffusion.data.planning import (
     concatenate_planning,
     scene_planning_samples,
 )
-from mapdiffusion.evaluation.online_errors import OnlineErrorConfig, simulate_online_map
 from mapdiffusion.evaluation.planning_metrics import planning_metrics
+from mapdiffusion.fusion import PlannerConfig, RasterConfig, Rasteriser, kmeans_anchors
+from mapdiffusion.fusion.scene_graph import batch_graphs
+from mapdiffusion.fusion.stack import FusionPlanner, scene_graphs, stack_inputs
 
 log = logging.getLogger(__name__)
 
@@ -186,18 +188,10 @@ def build_planning_set(refs, config: PlanningConfig, cache_dir: Path | None, see
     path = None if cache_dir is None else Path(cache_dir) / f"planning-{key}.npz"
     samples = PlanningSamples(**_load_or_build(path, build, fields))
 
-    def simulate() -> dict:
-        online, mask, _ = simulate_online_map(
-            samples.gt,
-            samples.gt_mask,
-            OnlineErrorConfig(severity=1.0, false_positive_rate=0.0),
-            rng=seed + 1,
-        )
-        n = samples.gt.shape[1]
-        return {"online": online[:, :n].astype(np.float32), "online_mask": samples.gt_mask & mask[:, :n]}
-
     opath = None if cache_dir is None else Path(cache_dir) / f"planning-online-{key}.npz"
-    arrays = _load_or_build(opath, simulate, ("online", "online_mask"))
+    arrays = _load_or_build(
+        opath, lambda: online_maps(samples.gt, samples.gt_mask, seed), ("online", "online_mask")
+    )
     return PlanningSet(samples, arrays["online"], arrays["online_mask"])
 
 
@@ -206,11 +200,7 @@ class Drawn:
     """Rasters (uint8), scene graphs and the BEV stand-in of a set, drawn once per map source."""
 
     def __init__(self, pset: PlanningSet, seed: int, chunk: int = 64) -> None:
-        from mapdiffusion.fusion import Rasteriser
-        from mapdiffusion.fusion.stack import scene_graphs, stack_inputs
-
         self.pset, self.rasteriser = pset, Rasteriser()
-        self._graphs, self._stack_inputs, self._scene_graphs = {}, stack_inputs, scene_graphs
         self.raster, self.graphs = {}, {}
         s, n = pset.samples, len(pset)
         for source in ("gt", "online"):
@@ -229,12 +219,10 @@ class Drawn:
     def inputs(self, variant: PlanVariant, idx: np.ndarray, refined: torch.Tensor | None = None):
         """The stack's inputs of samples ``idx`` for ``variant`` (``refined``: the refined map of
         those samples, ``(len(idx), N, P, 2)``, for the ``online+diffusion`` row)."""
-        from mapdiffusion.fusion.scene_graph import batch_graphs
-
         s = self.pset.samples
         source = "gt" if variant.map == "gt" else "online"
         pts, mask = self.pset.points(source)
-        inp = self._stack_inputs(s, idx, pts, mask, None, graph=False)
+        inp = stack_inputs(s, idx, pts, mask, None, graph=False)
         if variant.raster:
             image = self.raster[source][idx].float() / 255
             if refined is not None:  # the refined map's channels, the cached agent channels
@@ -248,7 +236,7 @@ class Drawn:
             inp.raster = image
         if variant.graph:
             if refined is not None:
-                inp.graph = batch_graphs(self._scene_graphs(s, idx, refined, torch.as_tensor(mask[idx])))
+                inp.graph = batch_graphs(scene_graphs(s, idx, refined, torch.as_tensor(mask[idx])))
             else:
                 inp.graph = batch_graphs([self.graphs[source][i] for i in idx])
         return inp
@@ -343,9 +331,6 @@ class Trained:
 
 
 def train(variant: PlanVariant, drawn: Drawn, cfg: PlanBenchConfig, seed: int, progress=None) -> Trained:
-    from mapdiffusion.fusion import PlannerConfig, RasterConfig, kmeans_anchors
-    from mapdiffusion.fusion.stack import FusionPlanner
-
     torch.manual_seed(seed)
     s = drawn.pset.samples
     anchors = kmeans_anchors(torch.as_tensor(s.ego_future), cfg.num_anchors, seed=seed)
@@ -438,7 +423,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: PlanBenchConf
     drawn_train = Drawn(train_set, seed=0)
     drawn_eval = {k: Drawn(v, seed=1) for k, v in evals.items()}
     rows, timing, shown = [], [], None
-    anchors = kmeans_anchors_np(train_set.samples.ego_future, cfg.num_anchors)
+    anchors = kmeans_anchors(torch.as_tensor(train_set.samples.ego_future), cfg.num_anchors, seed=0).numpy()
     for split, pset in evals.items():
         cv = constant_velocity(pset.samples)
         for name, plans in (("constant velocity", cv), ("nearest anchor", nearest_anchor(anchors, cv))):
@@ -453,7 +438,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: PlanBenchConf
             seconds = time.perf_counter() - t0
             timing.append({"row": variant.name, "seed": seed, "train_seconds": round(seconds, 1)})
             for split, drawn in drawn_eval.items():
-                plans, every = trained.plan(drawn, seed)
+                plans, _ = trained.plan(drawn, seed)
                 rows.append(
                     {
                         "row": variant.name,
@@ -464,7 +449,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: PlanBenchConf
                     }
                 )
                 if shown is None and split == cfg.eval_split and variant.map == "gt":
-                    shown = (trained.model.planner.anchors.numpy(), plans, every)
+                    shown = (trained.model.planner.anchors.numpy(), plans)
             log.info("%s seed %d: %.0f s", variant.name, seed, seconds)
     result = {
         "config": {k: v for k, v in asdict(cfg).items() if k != "variants"},
@@ -478,12 +463,6 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: PlanBenchConf
     if shown is not None:
         _figure(evals[cfg.eval_split], *shown, out / "planning.png")
     return result
-
-
-def kmeans_anchors_np(futures: np.ndarray, k: int) -> np.ndarray:
-    from mapdiffusion.fusion import kmeans_anchors
-
-    return kmeans_anchors(torch.as_tensor(futures), k, seed=0).numpy()
 
 
 def format_table(rows: list[dict], split: str, keys: tuple[str, ...] = METRIC_KEYS) -> str:
@@ -500,7 +479,7 @@ def format_table(rows: list[dict], split: str, keys: tuple[str, ...] = METRIC_KE
     return "\n".join(lines)
 
 
-def _figure(pset: PlanningSet, anchors, plans, every, path: Path) -> None:
+def _figure(pset: PlanningSet, anchors, plans, path: Path) -> None:
     try:
         import matplotlib
 

@@ -125,6 +125,17 @@ def cached_samples(
     return samples
 
 
+def online_maps(gt: np.ndarray, gt_mask: np.ndarray, seed: int, severity: float = 1.0) -> dict:
+    """One simulated online map per sample, on the ground truth's ``N`` slots: ``{"online",
+    "online_mask"}`` (seeded by ``seed + 1``; no false positives, so every online element has a
+    ground-truth slot, and dropped elements are masked)."""
+    online, mask, _ = simulate_online_map(
+        gt, gt_mask, OnlineErrorConfig(severity=severity, false_positive_rate=0.0), rng=seed + 1
+    )
+    n = gt.shape[1]
+    return {"online": online[:, :n].astype(np.float32), "online_mask": gt_mask & mask[:, :n]}
+
+
 def build_prediction_set(
     refs: list[SceneRef],
     config: PredictionConfig,
@@ -134,22 +145,13 @@ def build_prediction_set(
 ) -> PredictionSet:
     """Samples of ``refs`` with one simulated online map each (seeded); both cached on disk."""
     samples = cached_samples(refs, config, cache_dir, seed)
-
-    def simulate() -> dict:
-        online, mask, _ = simulate_online_map(
-            samples.gt,
-            samples.gt_mask,
-            OnlineErrorConfig(severity=severity, false_positive_rate=0.0),
-            rng=seed + 1,
-        )
-        n = samples.gt.shape[1]
-        return {"online": online[:, :n].astype(np.float32), "online_mask": samples.gt_mask & mask[:, :n]}
-
     path = None
     if cache_dir is not None:
         key = f"{_cache_key(refs, config, seed)}-{severity:g}"
         path = Path(cache_dir) / f"online-{key}.npz"
-    arrays = _load_or_build(path, simulate, ("online", "online_mask"))
+    arrays = _load_or_build(
+        path, lambda: online_maps(samples.gt, samples.gt_mask, seed, severity), ("online", "online_mask")
+    )
     return PredictionSet(samples, arrays["online"], arrays["online_mask"])
 
 
