@@ -2,9 +2,10 @@
 
 A whole QCNet map pads every polygon to the longest, so its ``(B, N, P)`` layout holds a point in a
 few percent of its slots. :meth:`~mapdiffusion.MapDiffusion.refine` (deterministic DDIM, no trust
-head) then runs its per-point work here: the codec, the start noise and the sampler's arithmetic on
-the valid points alone; only the denoiser sees the padded map. Every step but the denoiser is per
-point, and the denoiser reads no padded slot, so the result is the padded path's, bit for bit.
+head) then runs here on the valid points alone: the codec, the start noise, the sampler's arithmetic
+and the denoiser (:meth:`~mapdiffusion.denoisers.Denoiser.forward_valid`, which the U-Net runs on
+its points packed end to end, with no padded map). Every step but the denoiser is per point, and the
+denoiser reads no padded slot, so the result is the padded path's, bit for bit.
 """
 
 from __future__ import annotations
@@ -49,9 +50,7 @@ def refine_valid_points(model, online, x, masks, num_steps: int, start: str, gen
         x_start = z + model.noise_scale() * eps.reshape(-1, z.size(-1))[slot]
 
     def denoise(xs, t):
-        padded = xs.new_zeros(b * n * p, xs.size(-1)).index_copy(0, slot, xs).view(b, n, p, -1)
-        x0 = model._x0_hat(padded, t[:1].expand(b), *masks)
-        return x0.reshape(-1, xs.size(-1))[slot]
+        return model._x0_hat_valid(xs, slot, t[:1].expand(b), *masks)
 
     grid = model.truncation.inference_timesteps(num_steps)
     out = samplers.ddim(denoise, x_start, grid, model.schedule)

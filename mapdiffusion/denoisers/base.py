@@ -124,8 +124,104 @@ class Denoiser(nn.Module):
         context_polylines: torch.Tensor | None = None,
         context_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
+        check_tensor("sample", sample, 4, f"(B, N, P, D={self.config.latent_dim})")
+        inputs = self._inputs(
+            sample,
+            timestep,
+            element_mask,
+            point_mask,
+            cond,
+            cond_mask,
+            element_class,
+            context_polylines,
+            context_mask,
+        )
+        point_mask = inputs[2]
+        check_finite("sample", sample, point_mask)
+        if (
+            sample.shape[1] == 0
+        ):  # nothing to denoise, but keep a (zero) path to the weights so backward() works
+            return sample.clone() + 0.0 * sum(p.reshape(-1)[0] for p in self.parameters())
+        x = sample.masked_fill(~point_mask[..., None], 0.0)
+        out = self._forward(x, *inputs)
+        return out.masked_fill(~point_mask[..., None], 0.0)
+
+    def forward_valid(
+        self,
+        values: torch.Tensor,
+        slot: torch.Tensor,
+        timestep: torch.Tensor,
+        element_mask: torch.Tensor,
+        point_mask: torch.Tensor,
+        cond: torch.Tensor | None = None,
+        cond_mask: torch.Tensor | None = None,
+        element_class: torch.Tensor | None = None,
+        context_polylines: torch.Tensor | None = None,
+        context_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """:meth:`forward` on the valid points of a padded map, given as those points alone.
+
+        ``values`` are the rows of a ``(B, N, P, D)`` sample at its valid points, ``slot`` their
+        flat indices in ``B·N·P`` (``point_mask.reshape(-1).nonzero()``, in that order). Returns
+        ``forward(sample).reshape(-1, D)[slot]``. Cores that can skip the padded layout do (the
+        U-Net packs the points directly, :meth:`_forward_valid`); a mostly padded map, such as a
+        whole QCNet map, then costs what its points cost.
+
+        Shapes:
+            values ``(S, D)``, slot ``(S,)`` int, point_mask ``(B, N, P)`` (the rest as in
+            :meth:`forward`) → ``(S, D)``.
+        """
         d = self.config.latent_dim
-        check_tensor("sample", sample, 4, f"(B, N, P, D={d})")
+        check_tensor("values", values, 2, f"(S, D={d})")
+        if values.size(-1) != d:
+            raise ValueError(f"values must have shape (S, D={d}), got {tuple(values.shape)}")
+        b, n, p = point_mask.shape
+        shape = values.new_zeros(()).expand(b, n, p, values.size(-1))  # shape, dtype, device; no memory
+        inputs = self._inputs(
+            shape,
+            timestep,
+            element_mask,
+            point_mask,
+            cond,
+            cond_mask,
+            element_class,
+            context_polylines,
+            context_mask,
+        )
+        if slot.shape != (values.size(0),) or int(inputs[2].sum()) != values.size(0):
+            raise ValueError(
+                f"values must hold one row per valid point of point_mask ({int(inputs[2].sum())}), with "
+                f"slot their flat indices; got values {tuple(values.shape)} and slot {tuple(slot.shape)}"
+            )
+        check_finite("values", values)
+        if n == 0 or values.size(0) == 0:
+            return values.clone() + 0.0 * sum(p.reshape(-1)[0] for p in self.parameters())
+        return self._forward_valid(values, slot, *inputs)
+
+    def _forward_valid(
+        self, values, slot, t, element_mask, point_mask, cond, cond_mask, element_class, context
+    ):
+        """The padded map, :meth:`_forward`, its valid points (cores override this to skip the padding)."""
+        b, n, p = point_mask.shape
+        padded = values.new_zeros(b * n * p, values.size(-1)).index_copy(0, slot, values).view(b, n, p, -1)
+        out = self._forward(padded, t, element_mask, point_mask, cond, cond_mask, element_class, context)
+        return out.reshape(-1, values.size(-1))[slot]
+
+    def _inputs(
+        self,
+        sample,
+        timestep,
+        element_mask,
+        point_mask,
+        cond,
+        cond_mask,
+        element_class,
+        context_polylines,
+        context_mask,
+    ):
+        """Every input but the sample's values checked (``sample`` gives the shape, dtype and
+        device): ``(timestep, element_mask, point_mask, cond, cond_mask, element_class, context)``."""
+        d = self.config.latent_dim
         b, n, p, dim = sample.shape
         if dim != d:
             raise ValueError(f"sample must have shape (B, N, P, D={d}), got D={dim}")
@@ -150,17 +246,12 @@ class Denoiser(nn.Module):
             ):
                 raise ValueError(f"element_class values must lie in [0, {self.config.num_classes})")
             element_class = element_class.clamp(0, self.config.num_classes - 1)
-        check_finite("sample", sample, point_mask)
         context_polylines, context_mask = self._check_context(context_polylines, context_mask, sample)
         weight = next(self.parameters())
         if sample.dtype != weight.dtype:
             raise TypeError(f"sample has dtype {sample.dtype} but the denoiser's weights are {weight.dtype}")
-        if n == 0:  # nothing to denoise, but keep a (zero) path to the weights so backward() works
-            return sample.clone() + 0.0 * sum(p.reshape(-1)[0] for p in self.parameters())
-        x = sample.masked_fill(~point_mask[..., None], 0.0)
         context = None if context_polylines is None else (context_polylines, context_mask)
-        out = self._forward(x, timestep, element_mask, point_mask, cond, cond_mask, element_class, context)
-        return out.masked_fill(~point_mask[..., None], 0.0)
+        return timestep, element_mask, point_mask, cond, cond_mask, element_class, context
 
     def _check_context(self, context, context_mask, sample):
         if context is not None and not self.config.context_polylines:

@@ -44,6 +44,8 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
         x: ``(..., L, ..., C)``; mask: ``x.shape[:-1]``.
     """
     w = mask.to(x.dtype)[..., None]
+    if x.size(dim) == 1:  # one entry (a set of single vectors): the same numbers, two kernels fewer
+        return (x * w).squeeze(dim)
     return (x * w).sum(dim) / w.sum(dim).clamp(min=1)
 
 

@@ -26,7 +26,9 @@ class FiLMResBlock(nn.Module):
     """Two masked 3-tap convolutions with a FiLM (scale, shift) from the conditioning vector.
 
     Shapes:
-        x ``(G, C_in, L)``, mask ``(G, 1, L)``, film ``(G, E)`` → ``(G, C_out, L)``.
+        x ``(G, C_in, L)``, mask ``(G, 1, L)``, film ``(G, E)`` → ``(G, C_out, L)``; or packed rows
+        (:class:`PackedRows`): x ``(1, C_in, T)``, mask ``(1, 1, T)``, film ``(G, E)`` and ``rows``
+        ``(T,)``, the row of each sample.
     """
 
     def __init__(self, in_channels: int, out_channels: int, film_dim: int, dropout: float) -> None:
@@ -39,9 +41,14 @@ class FiLMResBlock(nn.Module):
         self.conv2 = nn.Conv1d(out_channels, out_channels, 3, padding=1)
         self.skip = nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, mask: torch.Tensor, film: torch.Tensor, rows: torch.Tensor | None = None
+    ) -> torch.Tensor:
         h = self.conv1(F.silu(self.norm1(x)) * mask)
-        scale, shift = rearrange(self.film(film), "g (two c) -> two g c 1", two=2)
+        if rows is None:
+            scale, shift = rearrange(self.film(film), "g (two c) -> two g c 1", two=2)
+        else:  # packed rows (1, C, T): each sample takes its row's FiLM vector
+            scale, shift = rearrange(self.film(film)[rows], "t (two c) -> two 1 c t", two=2)
         h = h * (1 + scale) + shift
         h = self.conv2(self.dropout(F.silu(self.norm2(h))) * mask)
         return (self.skip(x) + h) * mask
@@ -103,115 +110,150 @@ class UNet1DDenoiser(Denoiser):
         length = p + (-p) % mult
         rows = F.pad(rearrange(x, "b n p d -> (b n) d p"), (0, length - p))
         masks = F.pad(rearrange(point_mask, "b n p -> (b n) 1 p"), (0, length - p)).to(x.dtype)
-        groups = length_buckets(masks[:, 0] > 0, mult)
-
-        # the first features of each group, cropped to its length (rows are independent here)
-        first = [self.inp(rows[idx, :, :size]) * masks[idx, :, :size] for idx, size in groups]
+        packed = PackedRows.of(masks[:, 0] > 0, mult)
+        if packed is not None:  # mostly padded (a whole QCNet map): the rows end to end
+            rows, masks = packed.pack(rows), packed.pack(masks)
+        near = None
         if self.neighbours is not None:
             edges = self.neighbours.edges(x[..., :2], point_mask, element_class, *(context or ()))
-            full = _uncrop(first, groups, rows.size(0), length)
-            near = self.neighbours(rearrange(full[..., :p], "(b n) c p -> b n p c", b=b), edges)
-            near = F.pad(rearrange(near, "b n p c -> (b n) c p"), (0, length - p))
-            first = [h + near[idx, :, :size] * masks[idx, :, :size] for h, (idx, size) in zip(first, groups)]
-        elem = x.new_zeros(rows.size(0), first[0].size(1))
-        for h, (idx, size) in zip(first, groups):
-            elem[idx] = masked_mean(rearrange(h, "g c l -> g l c"), masks[idx, 0, :size] > 0, dim=1)
+
+            def near(first: torch.Tensor) -> torch.Tensor:
+                full = first if packed is None else packed.unpack(first, length)
+                h = self.neighbours(rearrange(full[..., :p], "(b n) c p -> b n p c", b=b), edges)
+                h = F.pad(rearrange(h, "b n p c -> (b n) c p"), (0, length - p))
+                return h if packed is None else packed.pack(h)
+
+        out = self._run(rows, masks, packed, t, element_mask, cond, cond_mask, element_class, near)
+        if packed is not None:
+            out = packed.unpack(out, length)
+        return rearrange(out[..., :p], "(b n) d p -> b n p d", b=b)
+
+    def _forward_valid(
+        self, values, slot, t, element_mask, point_mask, cond, cond_mask, element_class, context
+    ):
+        """The valid points packed end to end straight from ``values``: no padded map is built."""
+        if self.neighbours is not None or torch.compiler.is_compiling():
+            return super()._forward_valid(
+                values, slot, t, element_mask, point_mask, cond, cond_mask, element_class, context
+            )
+        b, n, p = point_mask.shape
+        mult = 2**self.levels
+        length = p + (-p) % mult
+        packed = PackedRows(F.pad(point_mask.reshape(b * n, p), (0, length - p)), mult)
+        pos = packed.start[slot // p] + slot % p
+        rows = values.new_zeros(values.size(1), packed.total)
+        rows[:, pos] = values.T
+        masks = values.new_zeros(packed.total)
+        masks[pos] = 1.0
+        out = self._run(
+            rows[None], masks[None, None], packed, t, element_mask, cond, cond_mask, element_class
+        )
+        return out[0][:, pos].T
+
+    def _run(self, rows, masks, packed, t, element_mask, cond, cond_mask, element_class, near=None):
+        """The network on ``(G, D, L)`` rows with masks ``(G, 1, L)``, or on ``packed`` ones
+        ``(1, D, T)``; ``near`` adds the neighbour features to the first ones."""
+        b = element_mask.size(0)
+        first = self.inp(rows) * masks
+        if near is not None:
+            first = first + near(first) * masks
+        if packed is None:
+            elem = masked_mean(rearrange(first, "g c l -> g l c"), masks[:, 0] > 0, dim=1)
+        else:
+            elem = packed.row_mean(first, masks)
         elem = rearrange(self.elem_proj(elem), "(b n) c -> b n c", b=b)
         if self.class_emb is not None and element_class is not None:
             elem = elem + self.class_emb(element_class)
         ctx = self.context(elem, element_mask, cond, cond_mask)
         film = F.silu(rearrange(self.time(t)[:, None] + ctx, "b n c -> (b n) c"))
+        return self._levels(first, masks, film, packed)
 
-        out = [self._levels(h, masks[idx, :, :size], film[idx]) for h, (idx, size) in zip(first, groups)]
-        return rearrange(_uncrop(out, groups, rows.size(0), length)[..., :p], "(b n) d p -> b n p d", b=b)
-
-    def _levels(self, h: torch.Tensor, m: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
-        """The residual levels and the output layer on ``(G, C, L)`` features with mask ``(G, 1, L)``."""
+    def _levels(
+        self, h: torch.Tensor, m: torch.Tensor, film: torch.Tensor, packed: PackedRows | None = None
+    ) -> torch.Tensor:
+        """The residual levels and the output layer on ``(G, C, L)`` features with mask ``(G, 1, L)``
+        (or on ``packed`` rows: ``(1, C, T)``, with each sample's row for the FiLM vectors)."""
         skips, masks = [], [m]
+        rows = [None if packed is None else packed.sample_row]
         for lvl, blocks in enumerate(self.down):
             for block in blocks:
-                h = block(h, masks[-1], film)
+                h = block(h, masks[-1], film, rows[-1])
             if lvl < self.levels:
                 skips.append(h)
                 h = self.downsample[lvl](h)
                 masks.append(F.max_pool1d(masks[-1], 2))
+                rows.append(None if packed is None else rows[-1][::2])
                 h = h * masks[-1]
         for blocks in self.up:
             masks.pop()
+            rows.pop()
             h = F.interpolate(h, scale_factor=2, mode="nearest")
             h = torch.cat([h, skips.pop()], dim=1) * masks[-1]
             for block in blocks:
-                h = block(h, masks[-1], film)
+                h = block(h, masks[-1], film, rows[-1])
         return self.out(F.silu(self.out_norm(h)) * m)
 
 
-GROUP_COST = 2048
-"""What one more group of rows costs, in padded point slots: every group runs every layer once, a
-fixed cost of a few dozen small kernels (measured on 2 CPU cores at hidden 16, where one group costs
-about what 2,000 slots do; ``benchmarks/qcnet_cost.py``)."""
+PACK_FILL = 0.5
+"""Rows are packed end to end when their cut lengths (and gaps) fill less than this share of the
+padded ``(G, L)`` layout; denser maps (bench-map's patches) keep the padded layout, with no copy."""
 
 
-def length_buckets(valid: torch.Tensor, multiple: int) -> list[tuple[slice | torch.Tensor, int]]:
-    """Rows grouped by how far their valid points reach, each group with the length it is cut to.
+class PackedRows:
+    """Rows of a ``(G, C, L)`` layout cut to their valid points and laid end to end in ``(1, C, T)``.
 
     Every convolution input of the U-Net is zero beyond a row's last valid point, so a row cut to
-    any length that covers its valid points and is a multiple of ``multiple`` (``2**levels``)
-    gives the same output there. Whole-map layouts (QCNet's: every polygon padded to the longest,
-    a few percent of the slots filled) then cost what their points cost. Candidate lengths are
-    ``multiple`` times powers of two (and the full length); neighbouring ones are merged where
-    the slots a merge pads cost less than a group (:data:`GROUP_COST`), exactly, by dynamic
-    programming over the few candidates. Rows without a valid point join the shortest group. One
-    group spanning every row is returned as ``slice(None)``, with no copy; so is every row, uncut,
-    while ``torch.compile`` / ``torch.export`` trace (the groups depend on the data).
+    any length that covers its valid points and is a multiple of ``multiple`` (``2**levels``) gives
+    the same output there. Each row is cut so, starts at a multiple of ``multiple`` and is followed
+    by ``multiple`` zero samples: at every level the gap holds at least one masked sample, which
+    is all a 3-tap convolution reaches, and the stride-2 samplings see each row as they would alone.
+    A whole QCNet map (every polygon padded to the longest, a few percent of its slots filled) then
+    costs what its points cost, in one pass of every layer. Rows without a valid point take no
+    samples.
 
     Shapes:
-        valid: ``(G, L)`` bool, ``L`` a multiple of ``multiple``. Returns ``[(rows, length), ...]``.
+        valid: ``(G, L)`` bool. ``pack``: ``(G, C, L)`` → ``(1, C, T)``; ``unpack`` the reverse
+        (zero outside the cut rows); ``sample_row``: ``(T,)``, the row each sample belongs to;
+        ``start``: ``(G,)``, where each row begins.
     """
-    full = valid.size(1)
-    if torch.compiler.is_compiling():
-        return [(slice(None), full)]
-    reach = (valid * torch.arange(1, full + 1, device=valid.device)).amax(-1)
-    sizes, size = [], multiple
-    while size < full:
-        sizes.append(size)
-        size *= 2
-    sizes.append(full)
-    bucket = torch.bucketize(reach, torch.tensor(sizes, device=valid.device))
-    empty = reach == 0  # no valid point: nothing to compute, so they ride with the shortest group
-    counts = torch.bincount(bucket[~empty], minlength=len(sizes)).tolist()
-    present = [k for k, c in enumerate(counts) if c]
-    if not present:
-        return [(slice(None), sizes[0])]
-    bucket = bucket.masked_fill(empty, present[0])
-    # best[i]: the cheapest grouping of the first i present buckets; a group ends at its longest
-    best, cut = [0.0], [0]
-    for i in range(1, len(present) + 1):
-        options = [
-            (best[j] + GROUP_COST + sum(counts[k] for k in present[j:i]) * sizes[present[i - 1]], j)
-            for j in range(i)
-        ]
-        cost, j = min(options)
-        best.append(cost)
-        cut.append(j)
-    ends, i = [], len(present)
-    while i:
-        ends.append((cut[i], i))
-        i = cut[i]
-    if len(ends) == 1:
-        return [(slice(None), sizes[present[-1]])]
-    groups = []
-    for j, i in reversed(ends):
-        lo, hi = present[j], present[i - 1]
-        rows = torch.nonzero((bucket >= lo) & (bucket <= hi)).squeeze(1)
-        groups.append((rows, sizes[hi]))
-    return groups
 
+    def __init__(self, valid: torch.Tensor, multiple: int) -> None:
+        g, full = valid.shape
+        device = valid.device
+        reach = (valid * torch.arange(1, full + 1, device=device)).amax(-1)
+        cut = (reach + multiple - 1) // multiple * multiple
+        span = torch.where(cut > 0, cut + multiple, 0)
+        start = torch.cumsum(span, 0) - span
+        self.rows = torch.repeat_interleave(torch.arange(g, device=device), cut)
+        first = torch.repeat_interleave(torch.cumsum(cut, 0) - cut, cut)
+        self.cols = torch.arange(self.rows.numel(), device=device) - first
+        self.start = start
+        self.pos = start[self.rows] + self.cols
+        self.total = int(span.sum())
+        self.sample_row = torch.repeat_interleave(torch.arange(g, device=device), span)
+        self.num_rows = g
 
-def _uncrop(parts: list[torch.Tensor], groups: list, rows: int, length: int) -> torch.Tensor:
-    """Cropped ``(G_k, C, L_k)`` group outputs back into one zero-padded ``(rows, C, length)``."""
-    if len(groups) == 1 and isinstance(groups[0][0], slice):
-        return F.pad(parts[0], (0, length - parts[0].size(-1)))
-    out = parts[0].new_zeros(rows, parts[0].size(1), length)
-    for h, (idx, size) in zip(parts, groups):
-        out[idx, :, :size] = h
-    return out
+    @classmethod
+    def of(cls, valid: torch.Tensor, multiple: int) -> PackedRows | None:
+        """The packing of ``valid``, or None where it would not save work (or while traced)."""
+        if torch.compiler.is_compiling() or valid.numel() == 0:
+            return None
+        packed = cls(valid, multiple)
+        return packed if 0 < packed.total < PACK_FILL * valid.numel() else None
+
+    def pack(self, x: torch.Tensor) -> torch.Tensor:
+        out = x.new_zeros(x.size(1), self.total)
+        out[:, self.pos] = x[self.rows, :, self.cols].T
+        return out[None]
+
+    def unpack(self, y: torch.Tensor, length: int) -> torch.Tensor:
+        out = y.new_zeros(self.num_rows, y.size(1), length)
+        out[self.rows, :, self.cols] = y[0][:, self.pos].T
+        return out
+
+    def row_mean(self, h: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Each row's mean of ``h`` over its valid samples (0 for a row with none): ``(G, C)``."""
+        w = mask[0, 0]
+        sums = h.new_zeros(self.num_rows, h.size(1)).index_add_(0, self.sample_row, (h[0] * w).T)
+        count = w.new_zeros(self.num_rows).index_add_(0, self.sample_row, w)
+        return sums / count.clamp(min=1)[:, None]

@@ -1,9 +1,8 @@
 """Cheap paths that must compute what the plain ones compute.
 
-* The U-Net cuts each group of elements to the length its valid points reach
-  (:func:`~mapdiffusion.denoisers.unet1d.length_buckets`), so a whole QCNet map, where every
-  polygon is padded to the longest, costs what its points cost. The output must equal the uncut
-  forward's.
+* The U-Net packs mostly padded rows end to end, each cut to the length its valid points reach
+  (:class:`~mapdiffusion.denoisers.unet1d.PackedRows`), so a whole QCNet map, where every polygon
+  is padded to the longest, costs what its points cost. The output must equal the padded forward's.
 * Attention over one key (QCNet's pl2pl rows are sets of single vectors) skips the kernel: the
   softmax over one key is exactly 1.
 """
@@ -17,7 +16,7 @@ from einops import rearrange
 
 from mapdiffusion.denoisers import DenoiserConfig, build_denoiser, unet1d
 from mapdiffusion.denoisers.layers import MaskedAttention
-from mapdiffusion.denoisers.unet1d import length_buckets
+from mapdiffusion.denoisers.unet1d import PackedRows
 
 LENGTHS = (3, 10, 0, 40, 2, 200, 17, 9)
 """Valid points per element: most short, one long, one element empty."""
@@ -40,44 +39,28 @@ def moved_off_identity(config: DenoiserConfig, seed=1):
     return model.eval()
 
 
-def uncut(monkeypatch):
-    """Every row at the full length: the forward before length buckets."""
-    monkeypatch.setattr(unet1d, "length_buckets", lambda valid, multiple: [(slice(None), valid.size(1))])
-
-
-def test_buckets_cover_each_row_and_are_multiples(monkeypatch):
-    monkeypatch.setattr(unet1d, "GROUP_COST", 0)  # every candidate length its own group
+def test_packing_cuts_each_row_to_a_multiple_with_a_gap_after_it():
     valid = whole_map()[2].reshape(len(LENGTHS), -1)
-    groups = length_buckets(valid, 4)
-    assert len(groups) > 3
-    rows = torch.cat([torch.as_tensor(idx).reshape(-1) for idx, _ in groups])
-    assert sorted(rows.tolist()) == list(range(len(LENGTHS)))
-    for idx, size in groups:
-        assert size % 4 == 0 and size <= valid.size(1)
-        reach = torch.tensor(LENGTHS)[idx]
-        assert bool((reach <= size).all())
-        # no row padded past twice its reach (an empty row rides with the shortest group)
-        assert bool(((reach > size // 2) | (size == 4) | (reach == 0)).all())
+    packed = PackedRows(valid, 4)
+    cuts = [-(-n // 4) * 4 for n in LENGTHS]
+    assert packed.total == sum(c + 4 for c in cuts if c)  # an empty row takes no sample
+    assert torch.bincount(packed.rows, minlength=len(LENGTHS)).tolist() == cuts
+    assert packed.sample_row.numel() == packed.total
+    starts = packed.pos[packed.cols == 0]
+    assert bool((starts % 4 == 0).all())  # aligned for every stride-2 level
+    x = torch.randn(len(LENGTHS), 3, 256) * valid[:, None]
+    y = packed.pack(x)
+    assert y.shape == (1, 3, packed.total)
+    assert torch.equal(packed.unpack(y, 256), x)  # nothing valid lost, nothing else kept
+    gaps = torch.ones(packed.total, dtype=torch.bool)
+    gaps[packed.pos] = False
+    assert int(gaps.sum()) == 4 * sum(1 for c in cuts if c) and float(y[0][:, gaps].abs().max()) == 0.0
 
 
-def test_groups_merge_where_a_group_costs_more_than_the_padding():
-    valid = whole_map()[2].reshape(len(LENGTHS), -1)
-    assert length_buckets(valid, 4) == [(slice(None), 256)]  # 8 rows: padding them is cheaper
-    many = torch.zeros(400, 256, dtype=torch.bool)
-    many[:399, :10] = True  # most polygons short, one long: the long one alone
-    many[399] = True
-    groups = length_buckets(many, 2)
-    assert [(len(idx), size) for idx, size in groups] == [(399, 16), (1, 256)]
-
-
-def test_one_group_when_every_row_reaches_alike():
-    valid = torch.ones(5, 20, dtype=torch.bool)
-    valid[2] = False  # an empty row changes nothing
-    assert length_buckets(valid, 4) == [(slice(None), 20)]
-    short = torch.zeros(5, 64, dtype=torch.bool)
-    short[:, :5] = True
-    assert length_buckets(short, 2) == [(slice(None), 8)]  # cut, but one group, no copy
-    assert length_buckets(torch.zeros(3, 8, dtype=torch.bool), 2) == [(slice(None), 2)]
+def test_dense_rows_keep_the_padded_layout():
+    assert PackedRows.of(torch.ones(5, 20, dtype=torch.bool), 4) is None
+    assert PackedRows.of(torch.zeros(3, 8, dtype=torch.bool), 2) is None  # nothing valid
+    assert PackedRows.of(whole_map()[2].reshape(len(LENGTHS), -1), 4) is not None
 
 
 @pytest.mark.parametrize(
@@ -90,8 +73,7 @@ def test_one_group_when_every_row_reaches_alike():
     ],
     ids=["plain", "three-levels", "neighbours", "cond"],
 )
-def test_length_buckets_give_the_uncut_output(monkeypatch, kw):
-    monkeypatch.setattr(unet1d, "GROUP_COST", 0)
+def test_packed_rows_give_the_padded_output(monkeypatch, kw):
     config = DenoiserConfig(kind="unet1d", latent_dim=2, hidden_dim=16, num_heads=2, **kw)
     model = moved_off_identity(config)
     x, element_mask, point_mask = whole_map()
@@ -102,9 +84,13 @@ def test_length_buckets_give_the_uncut_output(monkeypatch, kw):
         extra["cond"] = torch.randn(1, 3, 8)
     t = torch.tensor([5])
     x.requires_grad_(True)
+    calls = []
+    original = PackedRows.of
+    monkeypatch.setattr(PackedRows, "of", classmethod(lambda cls, *a: calls.append(1) or original(*a)))
     cut = model(x, t, element_mask, point_mask, **extra)
     (grad_cut,) = torch.autograd.grad(cut.square().sum(), x)
-    uncut(monkeypatch)
+    assert calls  # the packed path ran
+    monkeypatch.setattr(unet1d, "PACK_FILL", 0.0)  # never packed
     full = model(x, t, element_mask, point_mask, **extra)
     (grad_full,) = torch.autograd.grad(full.square().sum(), x)
     assert full.abs().max() > 1e-2  # a real output, not the identity's zero
@@ -112,14 +98,24 @@ def test_length_buckets_give_the_uncut_output(monkeypatch, kw):
     torch.testing.assert_close(grad_cut, grad_full, atol=1e-5, rtol=1e-4)
 
 
-def test_a_cut_too_short_would_change_the_output(monkeypatch):
-    """The test above can fail: cutting a row shorter than its valid points changes the result."""
+def test_rows_packed_without_a_gap_would_change_the_output(monkeypatch):
+    """The test above can fail: rows laid end to end with no gap between them leak into each other."""
     model = moved_off_identity(DenoiserConfig(kind="unet1d", latent_dim=2, hidden_dim=16, num_heads=2))
-    x, element_mask, point_mask = whole_map()
+    x, element_mask, point_mask = whole_map(lengths=(4, 8, 6, 2, 10, 200))
     t = torch.tensor([5])
+    init = PackedRows.__init__
+
+    def no_gap(self, valid, multiple):
+        init(self, valid, multiple)
+        cut = torch.bincount(self.rows, minlength=valid.size(0))
+        start = torch.cumsum(cut, 0) - cut
+        self.pos = start[self.rows] + self.cols
+        self.total = int(cut.sum())
+        self.sample_row = self.rows.clone()
+
     with torch.no_grad():
         right = model(x, t, element_mask, point_mask)
-        monkeypatch.setattr(unet1d, "length_buckets", lambda valid, multiple: [(slice(None), 64)])
+        monkeypatch.setattr(PackedRows, "__init__", no_gap)
         wrong = model(x, t, element_mask, point_mask)
     assert not torch.allclose(right, wrong, atol=1e-3)
 
@@ -193,3 +189,64 @@ def test_a_sparse_map_is_refined_on_its_valid_points_with_the_same_numbers(monke
     assert torch.equal(sparse[point_mask], padded[point_mask])
     assert torch.isnan(sparse[~point_mask]).all() and torch.isnan(padded[~point_mask]).all()
     assert (sparse[point_mask] - x[point_mask]).abs().max() > 1e-3  # it did refine
+
+
+def test_masked_mean_over_one_entry_is_the_general_mean():
+    from mapdiffusion.denoisers.layers import masked_mean
+
+    torch.manual_seed(0)
+    x = torch.randn(7, 5, 1, 4)
+    mask = torch.rand(7, 5, 1) > 0.4
+    w = mask.float()[..., None]
+    general = (x * w).sum(2) / w.sum(2).clamp(min=1)
+    assert torch.equal(masked_mean(x, mask, dim=2), general)
+    assert torch.equal(masked_mean(x, mask, dim=-2), general)
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"kind": "unet1d"},
+        {"kind": "unet1d", "channel_mult": (1, 2, 4), "cond_dim": 8},
+        {"kind": "unet1d", "neighbours": 3},
+        {"kind": "transformer"},
+    ],
+    ids=["unet", "unet-three-levels-cond", "unet-neighbours", "transformer"],
+)
+def test_forward_on_the_valid_points_is_forward_on_the_padded_map(kw):
+    """``forward_valid`` (the U-Net packs the points straight from them) gives the padded forward's
+    valid rows, and the same gradients."""
+    config = DenoiserConfig(latent_dim=2, hidden_dim=16, num_heads=2, **kw)
+    model = moved_off_identity(config)
+    x, element_mask, point_mask = whole_map()
+    extra = {"cond": torch.randn(1, 3, 8)} if kw.get("cond_dim") else {}
+    t = torch.tensor([5])
+    slot = point_mask.reshape(-1).nonzero().squeeze(1)
+    x.requires_grad_(True)
+    padded = model(x, t, element_mask, point_mask, **extra).reshape(-1, 2)[slot]
+    (grad_padded,) = torch.autograd.grad(padded.square().sum(), x)
+    values = x.detach().reshape(-1, 2)[slot].requires_grad_(True)
+    valid = model.forward_valid(values, slot, t, element_mask, point_mask, **extra)
+    (grad_valid,) = torch.autograd.grad(valid.square().sum(), values)
+    assert padded.abs().max() > 1e-2
+    torch.testing.assert_close(valid, padded, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(grad_valid, grad_padded.reshape(-1, 2)[slot], atol=1e-5, rtol=1e-4)
+
+
+def test_forward_valid_names_what_does_not_fit():
+    model = moved_off_identity(DenoiserConfig(kind="unet1d", latent_dim=2, hidden_dim=16, num_heads=2))
+    x, element_mask, point_mask = whole_map()
+    slot = point_mask.reshape(-1).nonzero().squeeze(1)
+    values = x.reshape(-1, 2)[slot]
+    t = torch.tensor([5])
+    with pytest.raises(ValueError, match="one row per valid point"):
+        model.forward_valid(values[:-1], slot[:-1], t, element_mask, point_mask)
+    with pytest.raises(ValueError, match=r"values must have shape \(S, D=2\)"):
+        model.forward_valid(values[:, :1], slot, t, element_mask, point_mask)
+    bad = values.clone()
+    bad[3, 0] = float("nan")
+    with pytest.raises(ValueError, match="values holds NaN"):
+        model.forward_valid(bad, slot, t, element_mask, point_mask)
+    empty = torch.zeros_like(point_mask)
+    out = model.forward_valid(values[:0], slot[:0], t, element_mask, empty)
+    assert out.shape == (0, 2)
