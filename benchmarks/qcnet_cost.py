@@ -17,9 +17,14 @@ off their identity start, and three things are timed:
 * ``train+diff``: the same plus :meth:`~mapdiffusion.adapters.qcnet.QCNetMapDiffusion.diffusion_loss`.
 
 Each is a ratio to the unwrapped encoder (``eval`` to its eval forward, the two training steps to
-its training step), measured in the same repeat: all variants run in turn in every repeat (the
-order rotates), and the table gives the median ratio over repeats. ``diff adds`` is the wrapped
-training step with the diffusion loss over the one without it. At 1 and 2 threads
+its training step), timed back to back with it: in every repeat each (variant, mode) runs right
+after (or, every other repeat, right before) the bare encoder in the same mode, so a change in the
+machine's speed between calls (this VM's varies by tens of percent over seconds) falls on both
+sides of the ratio. The table gives the median ratio over repeats. ``diff adds`` is the median
+``train+diff`` ratio over the median ``train`` ratio. The ``fastest`` columns divide the fastest
+wrapped call by the fastest bare one (over every bare call of the mode, so the bare side has more
+chances to be fast and the ratio leans high): under a noise that only ever adds time, the least
+disturbed call is the closest to the intrinsic cost. At 1 and 2 threads
 (``torch.set_num_threads``)::
 
     python benchmarks/qcnet_cost.py [--repeats 5] [--old] [--out runs/qcnet_cost.json]
@@ -193,7 +198,7 @@ def time_map(
     threads: int,
     repeats: int,
 ) -> list[dict]:
-    """Every (config, stage set, mode) against the bare encoder on one map, interleaved."""
+    """Every (config, stage set, mode) against the bare encoder on one map, each timed back to back with it."""
     torch.set_num_threads(threads)
     gen = torch.Generator().manual_seed(0)
     variants = [("bare", "-", None, encoder)]
@@ -202,38 +207,56 @@ def time_map(
             host = copy.deepcopy(encoder)
             handle = wrap_map_encoder(host, build_refiners(host, config, stages, fit, 1), stages=stages)
             variants.append((cname, stage_name(stages), handle, host))
+    bare_clear, bare_calls = _calls(encoder, None, data, gen)
     jobs = []  # (variant key, mode, clear, fn)
-    for cname, sname, handle, host in variants:
+    for cname, sname, handle, host in variants[1:]:
         clear, calls = _calls(host, handle, data, gen)
         jobs += [((cname, sname), mode, clear, fn) for mode, fn in calls.items()]
     for _, _, clear, fn in jobs:  # warm-up (and the once-per-stage scale check)
         clear()
         fn()
+    for fn in bare_calls.values():
+        bare_clear()
+        fn()
+    bare = {"eval": [], "train": []}
+    ratios: dict[tuple, list[float]] = {(key, mode): [] for key, mode, _, _ in jobs}
     times: dict[tuple, list[float]] = {(key, mode): [] for key, mode, _, _ in jobs}
     for r in range(repeats):
         shift = (r * 7) % len(jobs)
         for key, mode, clear, fn in jobs[shift:] + jobs[:shift]:
-            clear()
-            times[(key, mode)].append(_clock(fn))
+            reference = bare_calls["eval" if mode == "eval" else "train"]
+            order = (
+                ((bare_clear, reference), (clear, fn))
+                if r % 2 == 0
+                else ((clear, fn), (bare_clear, reference))
+            )
+            measured = []
+            for c, f in order:
+                c()
+                measured.append(_clock(f))
+            base, wrapped = measured if r % 2 == 0 else measured[::-1]
+            bare["eval" if mode == "eval" else "train"].append(base)
+            ratios[(key, mode)].append(wrapped / base)
+            times[(key, mode)].append(wrapped)
     for _, _, clear, _ in jobs:
         clear()
-    bare_eval, bare_train = times[(("bare", "-"), "eval")], times[(("bare", "-"), "train")]
+    bare_clear()
     rows = [
         {
             "map": name,
             "threads": threads,
             "config": "bare",
             "stages": "-",
-            "eval_ms": statistics.median(bare_eval),
-            "train_ms": statistics.median(bare_train),
+            "eval_ms": statistics.median(bare["eval"]),
+            "train_ms": statistics.median(bare["train"]),
         }
     ]
 
-    def ratio(a, b):
-        return statistics.median(x / y for x, y in zip(a, b))
-
     for cname, sname, handle, _ in variants[1:]:
         t = {mode: times[((cname, sname), mode)] for mode in ("eval", "train", "train+diff")}
+        x = {mode: statistics.median(ratios[((cname, sname), mode)]) for mode in t}
+        base = {mode: min(bare["eval" if mode == "eval" else "train"]) for mode in t}
+        fastest = {mode: min(t[mode]) / base[mode] for mode in t}  # the least disturbed call of each
         rows.append(
             {
                 "map": name,
@@ -243,10 +266,13 @@ def time_map(
                 "eval_ms": statistics.median(t["eval"]),
                 "train_ms": statistics.median(t["train"]),
                 "train_diff_ms": statistics.median(t["train+diff"]),
-                "eval_x": ratio(t["eval"], bare_eval),
-                "train_x": ratio(t["train"], bare_train),
-                "train_diff_x": ratio(t["train+diff"], bare_train),
-                "diff_adds_x": ratio(t["train+diff"], t["train"]),
+                "eval_x": x["eval"],
+                "train_x": x["train"],
+                "train_diff_x": x["train+diff"],
+                "diff_adds_x": x["train+diff"] / x["train"],
+                "eval_min_x": fastest["eval"],
+                "train_min_x": fastest["train"],
+                "diff_adds_min_x": fastest["train+diff"] / fastest["train"],
                 "refiner_parameters": sum(p.numel() for p in handle.parameters()),
             }
         )
@@ -260,20 +286,22 @@ def _mark(value: float, limit: float | None) -> str:
 
 def cost_table(rows: list[dict]) -> str:
     lines = [
-        "| threads | map | refiners | stages | eval × | train × | train+diff × | diff adds × | eval ms | train+diff ms |",
-        "|---:|---|---|---|---:|---:|---:|---:|---:|---:|",
+        "| threads | map | refiners | stages | eval × | train × | train+diff × | diff adds × | eval ms | train+diff ms "
+        "| eval × (fastest) | diff adds × (fastest) |",
+        "|---:|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         if r["config"] == "bare":
             lines.append(
                 f"| {r['threads']} | {r['map']} | bare encoder | - | 1 | 1 | | | {r['eval_ms']:.0f} | "
-                f"{r['train_ms']:.0f} (train) |"
+                f"{r['train_ms']:.0f} (train) | | |"
             )
             continue
         lines.append(
             f"| {r['threads']} | {r['map']} | {r['config']} | {r['stages']} | "
             f"{_mark(r['eval_x'], TARGETS[r['stages']])} | {r['train_x']:.2f} | {r['train_diff_x']:.2f} | "
-            f"{_mark(r['diff_adds_x'], DIFFUSION_TARGET)} | {r['eval_ms']:.0f} | {r['train_diff_ms']:.0f} |"
+            f"{_mark(r['diff_adds_x'], DIFFUSION_TARGET)} | {r['eval_ms']:.0f} | {r['train_diff_ms']:.0f} | "
+            f"{_mark(r['eval_min_x'], TARGETS[r['stages']])} | {_mark(r['diff_adds_min_x'], DIFFUSION_TARGET)} |"
         )
     return "\n".join(lines)
 
@@ -329,7 +357,7 @@ def run_cost(args, maps: list[tuple[str, HeteroData]]) -> dict:
                 )
     info["load_average_after"] = os.getloadavg()
     print(
-        f"\nmedian over {repeats} interleaved repeats; load average before {info['load_average_before'][0]:.2f}, "
+        f"\nmedian over {repeats} repeats of back-to-back ratios; load average before {info['load_average_before'][0]:.2f}, "
         f"after {info['load_average_after'][0]:.2f}; ✗: above issue 15's target "
         f"(eval: pt2pl, cart {TARGETS['pt2pl']}, pl2pl {TARGETS['pl2pl']}, all {TARGETS['all']}; "
         f"diff adds {DIFFUSION_TARGET})\n"
