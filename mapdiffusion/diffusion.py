@@ -189,13 +189,6 @@ class MapDiffusion(nn.Module):
         )
         return self._x0_from(x_scaled, raw, t, ab)
 
-    def _x0_hat_valid(self, xs, slot, t, *masks):
-        """:meth:`_x0_hat` on the valid points alone (``xs``: ``(S, D)`` at the flat ``slot``
-        indices of the masks' map), every batch element at the same step ``t``."""
-        ab = self.schedule.alpha_bar(t[:1], like=xs[None])[0]
-        raw = self.denoiser.forward_valid(ab.sqrt() * xs, slot, t, *masks)
-        return self._x0_from(xs, raw, t[:1], ab)
-
     def _x0_from(self, x_scaled, raw, t, ab):
         if self.prediction is Prediction.X0:
             return x_scaled + raw

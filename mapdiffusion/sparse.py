@@ -49,8 +49,10 @@ def refine_valid_points(model, online, x, masks, num_steps: int, start: str, gen
         eps = torch.randn((b, n, p, z.size(-1)), generator=generator, dtype=z.dtype).to(z.device)
         x_start = z + model.noise_scale() * eps.reshape(-1, z.size(-1))[slot]
 
-    def denoise(xs, t):
-        return model._x0_hat_valid(xs, slot, t[:1].expand(b), *masks)
+    def denoise(xs, t):  # model._x0_hat on the valid points; every element is at the same step
+        ab = model.schedule.alpha_bar(t[:1], like=xs[None])[0]
+        raw = model.denoiser.forward_valid(ab.sqrt() * xs, slot, t[:1].expand(b), *masks)
+        return model._x0_from(xs, raw, t[:1], ab)
 
     grid = model.truncation.inference_timesteps(num_steps)
     out = samplers.ddim(denoise, x_start, grid, model.schedule)
