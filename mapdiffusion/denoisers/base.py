@@ -138,10 +138,8 @@ class Denoiser(nn.Module):
         )
         point_mask = inputs[2]
         check_finite("sample", sample, point_mask)
-        if (
-            sample.shape[1] == 0
-        ):  # nothing to denoise, but keep a (zero) path to the weights so backward() works
-            return sample.clone() + 0.0 * sum(p.reshape(-1)[0] for p in self.parameters())
+        if sample.shape[1] == 0:
+            return self._nothing_to_denoise(sample)
         x = sample.masked_fill(~point_mask[..., None], 0.0)
         out = self._forward(x, *inputs)
         return out.masked_fill(~point_mask[..., None], 0.0)
@@ -195,8 +193,12 @@ class Denoiser(nn.Module):
             )
         check_finite("values", values)
         if n == 0 or values.size(0) == 0:
-            return values.clone() + 0.0 * sum(p.reshape(-1)[0] for p in self.parameters())
+            return self._nothing_to_denoise(values)
         return self._forward_valid(values, slot, *inputs)
+
+    def _nothing_to_denoise(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` unchanged, with a (zero) path to the weights so that ``backward()`` works."""
+        return x.clone() + 0.0 * sum(p.reshape(-1)[0] for p in self.parameters())
 
     def _forward_valid(
         self, values, slot, t, element_mask, point_mask, cond, cond_mask, element_class, context
