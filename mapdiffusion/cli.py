@@ -117,7 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
         "bench-predict",
         help="trajectory prediction on real tracks: ground-truth vs online vs online + map diffusion",
     )
-    p.add_argument("--data", required=True, help="data root laid out like ../shared/data")
+    p.add_argument(
+        "--data", default=None, help="data root laid out like ../shared/data (required but with --merge)"
+    )
     p.add_argument(
         "--test-data", default=None, help="another root of the same layout, scored as split 'extra'"
     )
@@ -132,6 +134,23 @@ def build_parser() -> argparse.ArgumentParser:
         "--reliance",
         action="store_true",
         help="only the map-reliance rows: each predictor fed no map, the ground truth, the online map",
+    )
+    p.add_argument(
+        "--variants",
+        nargs="+",
+        metavar="NAME",
+        help="only these rows, by name: vectornet:online, qcnet:online+diffusion:pt2pl:unet1d, ...",
+    )
+    p.add_argument("--seeds", nargs="+", type=int, metavar="S", help="only these seeds (default 0 1 2)")
+    p.add_argument("--horizons", nargs="+", type=float, metavar="H", help="only these horizons in s (3 6)")
+    p.add_argument(
+        "--cache", default=None, help="sample cache folder (default OUT/cache); runs can share one"
+    )
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        metavar="RUN",
+        help="merge these run folders' results.json into OUT and print the tables (no training)",
     )
     p.set_defaults(func=_bench_predict)
     p = sub.add_parser(

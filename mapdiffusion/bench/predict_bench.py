@@ -173,10 +173,21 @@ def _split_refs(refs, split: str, data: Path):
     return chosen
 
 
-def run(data: Path, out: Path, test_data: Path | None = None, cfg: PredictBenchConfig | None = None) -> dict:
+def run(
+    data: Path,
+    out: Path,
+    test_data: Path | None = None,
+    cfg: PredictBenchConfig | None = None,
+    cache: Path | None = None,
+) -> dict:
+    """Build the samples, train every variant and seed, score them; writes ``out/results.json``.
+
+    ``cache`` holds the samples and online maps (``out/cache`` when None): runs that share the
+    sample settings can share it, so per-seed processes build the samples once.
+    """
     cfg = cfg or PredictBenchConfig()
     out.mkdir(parents=True, exist_ok=True)
-    cache = out / "cache"
+    cache = out / "cache" if cache is None else Path(cache)
     started = time.perf_counter()
     refs = discover_scenes(data)
     extra_refs = None
@@ -249,6 +260,75 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: PredictBenchC
     }
     (out / "results.json").write_text(json.dumps(result, indent=1, default=float))
     return result
+
+
+SAMPLE_FIELDS = (
+    "train",
+    "train_vectornet",
+    "stride",
+    "num_points",
+    "history_s",
+    "min_speed",
+    "ahead_m",
+    "behind_m",
+    "side_m",
+    "max_train_per_scene",
+    "max_test_per_scene",
+    "eval_split",
+)
+"""Config fields that runs must share to be merged: the samples and the training, not the
+variants, seeds or horizons each run took."""
+
+
+def merge_results(folders: list[Path], out: Path) -> dict:
+    """One ``results.json`` from the runs in ``folders`` (each with its own ``results.json``),
+    such as one process per seed or per variant; written to ``out/results.json``.
+
+    Raises:
+        ValueError: a folder without results, runs whose samples or training differ, or the
+            same row (variant, seed, split, horizon, subset) in two runs.
+    """
+    if not folders:
+        raise ValueError("folders: give at least one run folder to merge")
+    results = []
+    for folder in folders:
+        path = Path(folder) / "results.json"
+        if not path.is_file():
+            raise ValueError(f"folders: {folder} has no results.json")
+        results.append(json.loads(path.read_text()))
+    first = results[0]["config"]
+    for folder, res in zip(folders[1:], results[1:]):
+        differ = [k for k in SAMPLE_FIELDS if res["config"].get(k) != first.get(k)]
+        if differ:
+            raise ValueError(f"folders: {folder} was run with other {', '.join(differ)} than {folders[0]}")
+    rows, seen, counts, online_error = [], set(), {}, {}
+    for folder, res in zip(folders, results):
+        for r in res["rows"]:
+            key = (*_key(r), r["seed"], r["split"], r.get("horizon"), r.get("subset", "all"))
+            if key in seen:
+                raise ValueError(f"folders: {folder} repeats the row {key}")
+            seen.add(key)
+            rows.append(r)
+        counts.update(res["num_samples"])
+        online_error.update(res["online_error_m"])
+    configs = [r["config"] for r in results]
+    merged = {
+        "config": {
+            **first,
+            "seeds": sorted({s for c in configs for s in c["seeds"]}),
+            "horizons": sorted({h for c in configs for h in c["horizons"]}),
+            "variants": list(dict.fromkeys(v for c in configs for v in c["variants"])),
+        },
+        "merged_from": [str(f) for f in folders],
+        "num_samples": counts,
+        "online_error_m": online_error,
+        "seconds": sum(r["seconds"] for r in results),
+        "timing": [t for r in results for t in r["timing"]],
+        "rows": rows,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(merged, indent=1, default=float))
+    return merged
 
 
 # ---------------------------------------------------------------------- report
@@ -418,17 +498,42 @@ def _figure(path: Path, pset, model: pm.Trained) -> None:
     plt.close(fig)
 
 
-def main(args) -> None:
-    overrides = {"eval_split": "val"} if getattr(args, "validate", False) else {}
-    if getattr(args, "reliance", False):
-        overrides["variants"] = PredictBenchConfig.reliance().variants
-    cfg = PredictBenchConfig.quick(**overrides) if args.quick else PredictBenchConfig(**overrides)
-    result = run(Path(args.data), Path(args.out), Path(args.test_data) if args.test_data else None, cfg)
-    print(f"samples: {result['num_samples']}")
-    print(f"online-map error (m): {result['online_error_m']}, {result['seconds']:.0f} s")
-    splits = [cfg.eval_split] + (["extra"] if args.test_data else [])
-    for horizon in cfg.horizons:
+def _print_tables(result: dict, splits: list[str]) -> None:
+    for horizon in result["config"]["horizons"]:
         for split in splits:
             for subset in ("all", "turning"):
                 print(format_table(result["rows"], split, horizon, subset) + "\n")
+
+
+def main(args) -> None:
+    if getattr(args, "merge", None):
+        result = merge_results([Path(f) for f in args.merge], Path(args.out))
+        splits = sorted({r["split"] for r in result["rows"]}, key=lambda s: s == "extra")
+        _print_tables(result, splits)
+        print(f"merged {len(args.merge)} runs into {Path(args.out) / 'results.json'}")
+        return
+    if not args.data:
+        raise SystemExit("bench-predict: --data is required (unless --merge)")
+    overrides = {"eval_split": "val"} if getattr(args, "validate", False) else {}
+    if getattr(args, "reliance", False):
+        overrides["variants"] = PredictBenchConfig.reliance().variants
+    if getattr(args, "variants", None):
+        try:
+            overrides["variants"] = tuple(pm.Variant.parse(v) for v in args.variants)
+        except ValueError as e:
+            raise SystemExit(f"bench-predict: --variants: {e}") from None
+    for flag in ("horizons", "seeds"):
+        if getattr(args, flag, None):
+            overrides[flag] = tuple(getattr(args, flag))
+    try:
+        cfg = PredictBenchConfig.quick(**overrides) if args.quick else PredictBenchConfig(**overrides)
+    except ValueError as e:
+        raise SystemExit(f"bench-predict: {e}") from None
+    cache = Path(args.cache) if getattr(args, "cache", None) else None
+    result = run(
+        Path(args.data), Path(args.out), Path(args.test_data) if args.test_data else None, cfg, cache
+    )
+    print(f"samples: {result['num_samples']}")
+    print(f"online-map error (m): {result['online_error_m']}, {result['seconds']:.0f} s")
+    _print_tables(result, [cfg.eval_split] + (["extra"] if args.test_data else []))
     print(f"wrote {Path(args.out) / 'results.json'} and {Path(args.out) / 'prediction.png'}")

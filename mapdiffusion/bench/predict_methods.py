@@ -88,6 +88,27 @@ class Variant:
             parts += ([self.stage] if self.predictor == "qcnet" else []) + [self.core]
         return ":".join(parts)
 
+    @classmethod
+    def parse(cls, name: str) -> Variant:
+        """The variant a :attr:`name` names: ``vectornet:gt``, ``vectornet:online+diffusion:unet1d``,
+        ``qcnet:online+diffusion:pt2pl:transformer``."""
+        parts = name.split(":")
+        predictor, rest = parts[0], parts[1:]
+        if predictor not in PREDICTORS or not rest:
+            raise ValueError(
+                f"variant {name!r}: expected PREDICTOR:MAP[:STAGE]:CORE, predictor one of {PREDICTORS}"
+            )
+        if rest[0] not in REFINED:
+            if len(rest) != 1:
+                raise ValueError(f"variant {name!r}: map {rest[0]!r} takes no stage or core")
+            return cls(predictor, rest[0])
+        want = 3 if predictor == "qcnet" else 2
+        if len(rest) != want:
+            form = "qcnet:MAP:STAGE:CORE" if predictor == "qcnet" else "vectornet:MAP:CORE"
+            raise ValueError(f"variant {name!r}: a refined map is named {form}")
+        stage, core = (rest[1], rest[2]) if predictor == "qcnet" else ("-", rest[1])
+        return cls(predictor, rest[0], stage, core)
+
 
 def default_variants() -> list[Variant]:
     """Every configuration of the benchmark, baselines first."""

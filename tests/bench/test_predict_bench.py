@@ -383,3 +383,131 @@ def test_samples_and_online_maps_are_cached_and_reread_exactly(tmp_path, monkeyp
     assert (first.online != toy.gt).any()  # a simulated map, not the ground truth
     with pytest.raises(AssertionError, match="rebuilt"):  # another seed is another online map
         pd.build_prediction_set(refs, PredictionConfig(), tmp_path / "cache", seed=4)
+
+
+def test_a_variant_name_parses_back_to_the_variant():
+    variants = [*pm.default_variants(), pm.Variant("vectornet", "online+refiner", "-", "transformer")]
+    for v in variants:
+        assert pm.Variant.parse(v.name) == v
+
+
+@pytest.mark.parametrize(
+    "name, match",
+    [
+        ("hivt:gt", "predictor one of"),
+        ("qcnet", "PREDICTOR:MAP"),
+        ("qcnet:gt:pt2pl", "takes no stage"),
+        ("qcnet:online+diffusion:unet1d", "qcnet:MAP:STAGE:CORE"),
+        ("vectornet:online+diffusion:-:unet1d", "vectornet:MAP:CORE"),
+        ("qcnet:online+diffusion:pl2pl:unet1d", "only the transformer"),
+        ("qcnet:bogus", "map must be one of"),
+    ],
+)
+def test_bad_variant_names_raise(name, match):
+    with pytest.raises(ValueError, match=match):
+        pm.Variant.parse(name)
+
+
+def _run_folder(root, name, seeds, variants, horizon=3.0, **config):
+    rows = [
+        {
+            "predictor": v.predictor,
+            "map": v.map,
+            "stage": v.stage,
+            "core": v.core,
+            "seed": s,
+            "minADE": 1.0 + s,
+            "minFDE": 2.0 + s + (v.map == "online"),
+            "MR": 0.2,
+            "minAHE": 10.0,
+            "minFHE": 5.0,
+            "split": "test",
+            "horizon": horizon,
+            "subset": subset,
+        }
+        for v in variants
+        for s in seeds
+        for subset in ("all", "turning")
+    ]
+    cfg = {**json.loads(json.dumps(pb.asdict(pb.PredictBenchConfig()), default=float)), **config}
+    cfg |= {"seeds": list(seeds), "horizons": [horizon], "variants": [v.name for v in variants]}
+    result = {
+        "config": cfg,
+        "num_samples": {str(horizon): {"train": 5}},
+        "online_error_m": {str(horizon): {"test": 1.0}},
+        "seconds": 10.0,
+        "timing": [{"name": v.name, "seed": s} for v in variants for s in seeds],
+        "rows": rows,
+    }
+    folder = root / name
+    folder.mkdir()
+    (folder / "results.json").write_text(json.dumps(result))
+    return folder
+
+
+def test_merge_joins_per_seed_runs_and_refuses_what_does_not_belong_together(tmp_path, capsys):
+    base = [pm.Variant("vectornet", "gt"), pm.Variant("vectornet", "online")]
+    ref = pm.Variant("vectornet", "online+diffusion", "-", "transformer")
+    a = _run_folder(tmp_path, "a", (0, 1), base)
+    b = _run_folder(tmp_path, "b", (0,), [ref])
+    c = _run_folder(tmp_path, "c", (1,), [ref])
+    merged = pb.merge_results([a, b, c], tmp_path / "out")
+    assert len(merged["rows"]) == 2 * 2 * 2 + 2 + 2
+    assert merged["config"]["seeds"] == [0, 1] and merged["seconds"] == 30.0
+    assert merged["config"]["variants"] == [v.name for v in (*base, ref)]
+    assert json.loads((tmp_path / "out" / "results.json").read_text())["rows"] == merged["rows"]
+    entries = {e["key"][1]: e for e in pb.summarize(merged["rows"], "test", 3.0)}
+    assert entries["online+diffusion"]["seeds"] == 2
+    with pytest.raises(ValueError, match="repeats the row"):
+        pb.merge_results([a, b, b], tmp_path / "out2")
+    other = _run_folder(tmp_path, "d", (2,), [ref], stride=10)
+    with pytest.raises(ValueError, match="other stride"):
+        pb.merge_results([a, other], tmp_path / "out3")
+    with pytest.raises(ValueError, match="has no results.json"):
+        pb.merge_results([a, tmp_path / "missing"], tmp_path / "out4")
+    with pytest.raises(ValueError, match="at least one"):
+        pb.merge_results([], tmp_path / "out5")
+    from mapdiffusion.cli import main as cli_main
+
+    cli_main(["bench-predict", "--merge", str(a), str(b), str(c), "--out", str(tmp_path / "cli")])
+    printed = capsys.readouterr().out
+    assert "online+diffusion" in printed and "merged 3 runs" in printed
+
+
+def test_cli_picks_variants_seeds_horizons_and_a_shared_cache(tmp_path, monkeypatch):
+    seen = {}
+
+    def fake_run(data, out, test_data, cfg, cache):
+        seen.update(cfg=cfg, cache=cache)
+        return {
+            "num_samples": {},
+            "online_error_m": {},
+            "seconds": 0.0,
+            "rows": [],
+            "config": {"horizons": []},
+        }
+
+    monkeypatch.setattr(pb, "run", fake_run)
+    from mapdiffusion.cli import main as cli_main
+
+    argv = [
+        "bench-predict",
+        "--data",
+        str(tmp_path),
+        "--out",
+        str(tmp_path / "o"),
+        "--cache",
+        str(tmp_path / "c"),
+    ]
+    cli_main(
+        [*argv, "--variants", "vectornet:online+refiner:transformer", "--seeds", "1", "2", "--horizons", "6"]
+    )
+    cfg = seen["cfg"]
+    assert cfg.variants == (pm.Variant("vectornet", "online+refiner", "-", "transformer"),)
+    assert cfg.seeds == (1, 2) and cfg.horizons == (6.0,) and seen["cache"] == tmp_path / "c"
+    with pytest.raises(SystemExit, match="--variants: variant 'qcnet:gt:x'"):
+        cli_main([*argv, "--variants", "qcnet:gt:x"])
+    with pytest.raises(SystemExit, match="horizons must be positive"):
+        cli_main([*argv, "--horizons", "-3"])
+    with pytest.raises(SystemExit, match="--data is required"):
+        cli_main(["bench-predict", "--out", str(tmp_path)])
