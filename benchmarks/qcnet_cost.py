@@ -28,6 +28,7 @@ disturbed call is the closest to the intrinsic cost. At 1 and 2 threads
 (``torch.set_num_threads``)::
 
     python benchmarks/qcnet_cost.py [--repeats 5] [--old] [--out runs/qcnet_cost.json]
+    python benchmarks/qcnet_cost.py --stages pl2pl all --one-pass   # the row groups on and off
     python benchmarks/qcnet_cost.py --quick          # smoke test: one map, 1 thread, 1 repeat
     python benchmarks/qcnet_cost.py --quality map predict --predict-quick --seeds 0 1 2
 
@@ -41,6 +42,7 @@ default setting of each on the test split. Without the data folder the script sa
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import json
 import os
@@ -56,6 +58,7 @@ from torch_geometric.data import Batch, HeteroData
 
 from mapdiffusion.adapters.qcnet import STAGES, default_diffusion, with_ground_truth, wrap_map_encoder
 from mapdiffusion.adapters.qcnet_stages import DEFAULT_DENOISERS
+from mapdiffusion.denoisers import transformer
 from mapdiffusion.models import QCNetMapEncoder
 from mapdiffusion.models.map_heterodata import map_to_heterodata
 
@@ -83,6 +86,9 @@ NEW_DEFAULTS: dict[str, dict[str, object]] = {stage: {} for stage in STAGES}
 """``default_diffusion``'s own defaults, whatever they are when the script runs."""
 
 STAGE_SETS = (("pt2pl",), ("cart",), ("pl2pl",), STAGES)
+ONE_PASS = "new, one pass"
+"""``--one-pass``: the new defaults with the Transformer's row groups turned off
+(:func:`~mapdiffusion.denoisers.transformer.row_buckets`), the padded pass it had before."""
 TARGETS = {"pt2pl": 1.15, "cart": 1.15, "pl2pl": 1.30, "all": 1.50}
 """Issue 15: the most one refinement step may cost, eval forward, as a ratio to the bare encoder."""
 DIFFUSION_TARGET = 1.50
@@ -159,6 +165,23 @@ def _clock(fn: Callable[[], None]) -> float:
     return (time.perf_counter() - start) * 1e3
 
 
+@contextlib.contextmanager
+def _one_pass():
+    saved, transformer.BUCKET_MAX = transformer.BUCKET_MAX, 1
+    try:
+        yield
+    finally:
+        transformer.BUCKET_MAX = saved
+
+
+def _in_one_pass(fn: Callable[[], None]) -> Callable[[], None]:
+    def call():
+        with _one_pass():
+            fn()
+
+    return call
+
+
 def _calls(encoder, handle, data, gen):
     params = [*encoder.parameters(), *(handle.parameters() if handle is not None else ())]
 
@@ -211,6 +234,8 @@ def time_map(
     jobs = []  # (variant key, mode, clear, fn)
     for cname, sname, handle, host in variants[1:]:
         clear, calls = _calls(host, handle, data, gen)
+        if cname == ONE_PASS:
+            calls = {mode: _in_one_pass(fn) for mode, fn in calls.items()}
         jobs += [((cname, sname), mode, clear, fn) for mode, fn in calls.items()]
     for _, _, clear, fn in jobs:  # warm-up (and the once-per-stage scale check)
         clear()
@@ -326,6 +351,9 @@ def run_cost(args, maps: list[tuple[str, HeteroData]]) -> dict:
     encoder = QCNetMapEncoder(**HOST)
     fit = Batch.from_data_list([d for _, d in maps])
     configs = {"old": OLD_DEFAULTS, "new": NEW_DEFAULTS} if args.old else {"new": NEW_DEFAULTS}
+    if args.one_pass:
+        configs[ONE_PASS] = NEW_DEFAULTS
+    stage_sets = [s for s in STAGE_SETS if stage_name(s) in args.stages]
     threads = (1,) if args.quick else tuple(args.threads)
     repeats = 1 if args.quick else args.repeats
     info = {
@@ -344,7 +372,7 @@ def run_cost(args, maps: list[tuple[str, HeteroData]]) -> dict:
     for t in threads:
         for name, data in maps:
             load = os.getloadavg()[0]
-            rows += time_map(name, data, encoder, configs, fit, STAGE_SETS, t, repeats)
+            rows += time_map(name, data, encoder, configs, fit, stage_sets, t, repeats)
             print(
                 f"  {name}, {t} thread(s): done ({time.perf_counter() - start:.0f} s; load average "
                 f"{load:.2f} before, {os.getloadavg()[0]:.2f} after)",
@@ -552,6 +580,18 @@ def main() -> None:
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--old", action="store_true", help="also time the defaults before issue 15")
     parser.add_argument("--quick", action="store_true", help="smoke test: one map, 1 thread, 1 repeat")
+    parser.add_argument(
+        "--stages",
+        nargs="+",
+        choices=[stage_name(s) for s in STAGE_SETS],
+        default=[stage_name(s) for s in STAGE_SETS],
+        help="only these stage sets",
+    )
+    parser.add_argument(
+        "--one-pass",
+        action="store_true",
+        help="also time the new defaults with the Transformer's row groups off (its padded pass)",
+    )
     parser.add_argument(
         "--quality",
         nargs="+",

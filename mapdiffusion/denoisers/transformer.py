@@ -14,6 +14,56 @@ def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torc
     return x * (1 + scale) + shift
 
 
+BUCKET_MIN_ROWS = 32
+"""Rows per bucket at least: with fewer, the extra passes through the layers cost more than the
+padding they skip (bench batches of 32 scenes stay in one pass)."""
+BUCKET_MAX = 4
+"""Buckets at most."""
+BUCKET_SAVING = 0.15
+"""Rows are bucketed only when that cuts the padded tokens by at least this share."""
+
+
+def row_buckets(element_mask: torch.Tensor, point_mask: torch.Tensor) -> list[tuple] | None:
+    """Rows grouped by how far their valid elements and points reach, each group cut to its own reach.
+
+    Every step of the Transformer reads only its own row (scene), and a row's elements beyond its
+    last valid one (points beyond its last valid point) are masked everywhere, so a group of rows
+    cut to ``(n_k, p_k)`` gives the same output on what it keeps. A whole QCNet map's pl2pl sets
+    (224 polygons, 63–216 edges each, padded to 216) then attend over 69 % of the padded keys'
+    work. Rows are sorted by their own padded size and split into up to :data:`BUCKET_MAX` groups
+    of equal count.
+
+    Returns:
+        ``[(rows, n_k, p_k), ...]`` (``rows`` a ``(b_k,)`` index tensor; rows with no valid
+        point are in none), or None where one padded pass is as good: under tracing, fewer than
+        ``2 · BUCKET_MIN_ROWS`` rows, no valid point, or less than :data:`BUCKET_SAVING` saved.
+
+    Shapes:
+        element_mask ``(B, N)``, point_mask ``(B, N, P)``.
+    """
+    if torch.compiler.is_compiling() or torch.jit.is_tracing():
+        return None  # the grouping depends on the data: traced programs stay padded
+    b, n, p = point_mask.shape
+    count = min(BUCKET_MAX, b // BUCKET_MIN_ROWS)
+    if count < 2:
+        return None
+    valid = point_mask & element_mask[..., None]
+    n_reach = (valid.any(2) * torch.arange(1, n + 1, device=valid.device)).amax(1)
+    p_reach = (valid.any(1) * torch.arange(1, p + 1, device=valid.device)).amax(1)
+    size = n_reach * p_reach
+    order = torch.argsort(size, stable=True)
+    order = order[size[order] > 0]  # rows with no valid point take no pass (their output is masked)
+    if order.numel() == 0:
+        return None
+    groups = []
+    for rows in torch.tensor_split(order, min(count, order.numel())):
+        groups.append((rows, int(n_reach[rows].max()), int(p_reach[rows].max())))
+    tokens = sum(len(rows) * n_k * p_k for rows, n_k, p_k in groups)
+    if tokens > (1 - BUCKET_SAVING) * b * n * p:
+        return None
+    return groups
+
+
 class MapBlock(nn.Module):
     """One block: point attention within each element, element attention across the scene,
     optional cross-attention to condition tokens, and an MLP — each sub-layer gated by adaLN-Zero.
@@ -89,6 +139,26 @@ class TransformerDenoiser(Denoiser):
             nn.init.zeros_(layer.bias)
 
     def _forward(self, x, t, element_mask, point_mask, cond, cond_mask, element_class, context=None):
+        groups = row_buckets(element_mask, point_mask)
+        if groups is None:
+            return self._forward_padded(
+                x, t, element_mask, point_mask, cond, cond_mask, element_class, context
+            )
+        out = torch.zeros_like(x)
+        for rows, n_k, p_k in groups:
+            out[rows, :n_k, :p_k] = self._forward_padded(
+                x[rows, :n_k, :p_k],
+                t[rows],
+                element_mask[rows, :n_k],
+                point_mask[rows, :n_k, :p_k],
+                None if cond is None else cond[rows],
+                None if cond_mask is None else cond_mask[rows],
+                None if element_class is None else element_class[rows, :n_k],
+                None if context is None else tuple(c[rows] for c in context),
+            )
+        return out
+
+    def _forward_padded(self, x, t, element_mask, point_mask, cond, cond_mask, element_class, context=None):
         b, n, p, _ = x.shape
         h = self.inp(x) + sinusoidal_embedding(torch.arange(p, device=x.device), self.config.hidden_dim).to(
             x.dtype

@@ -5,6 +5,9 @@
   is padded to the longest, costs what its points cost. The output must equal the padded forward's.
 * Attention over one key (QCNet's pl2pl rows are sets of single vectors) skips the kernel: the
   softmax over one key is exactly 1.
+* The Transformer groups many rows by how far their valid elements and points reach and cuts each
+  group to its reach (:func:`~mapdiffusion.denoisers.transformer.row_buckets`): a whole map's
+  pl2pl sets then attend over far fewer padded keys. The output must equal the one-pass forward's.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from einops import rearrange
 
-from mapdiffusion.denoisers import DenoiserConfig, build_denoiser, unet1d
+from mapdiffusion.denoisers import DenoiserConfig, build_denoiser, transformer, unet1d
 from mapdiffusion.denoisers.layers import MaskedAttention
 from mapdiffusion.denoisers.unet1d import PackedRows
 
@@ -250,3 +253,93 @@ def test_forward_valid_names_what_does_not_fit():
     empty = torch.zeros_like(point_mask)
     out = model.forward_valid(values[:0], slot[:0], t, element_mask, empty)
     assert out.shape == (0, 2)
+
+
+def many_rows(b=96, n=40, p=1, d=2, seed=0, prefix=True):
+    """``b`` rows of sets (``p = 1``) or polylines of varied size; valid elements first or scattered."""
+    gen = torch.Generator().manual_seed(seed)
+    sizes = torch.randint(1, n + 1, (b,), generator=gen)
+    sizes[5] = 0  # a row with nothing valid
+    element_mask = torch.arange(n) < sizes[:, None]
+    if not prefix:  # holes before each row's last valid element
+        element_mask &= torch.rand(b, n, generator=gen) < 0.7
+    lengths = torch.randint(1, p + 1, (b, n), generator=gen)
+    point_mask = (torch.arange(p) < lengths[..., None]) & element_mask[..., None]
+    return torch.randn(b, n, p, d, generator=gen), element_mask, point_mask
+
+
+def test_row_buckets_sort_rows_and_cut_each_group_to_its_reach(monkeypatch):
+    _, element_mask, point_mask = many_rows(b=100, n=30, p=4)
+    groups = transformer.row_buckets(element_mask, point_mask)
+    assert groups is not None and len(groups) == min(
+        transformer.BUCKET_MAX, 100 // transformer.BUCKET_MIN_ROWS
+    )
+    rows = torch.cat([r for r, _, _ in groups])
+    assert sorted(rows.tolist()) == [r for r in range(100) if r != 5]  # the empty row takes no pass
+    valid = point_mask & element_mask[..., None]
+    for r, n_k, p_k in groups:
+        assert bool(valid[r].any(-1).any(0)[n_k - 1]) and not valid[r, n_k:].any()  # cut at the reach
+        assert bool(valid[r].any(1).any(0)[p_k - 1]) and not valid[r, :, p_k:].any()
+    sizes = [n_k * p_k for _, n_k, p_k in groups]
+    assert sizes == sorted(sizes)
+    dense = torch.ones(100, 30, dtype=torch.bool)
+    assert transformer.row_buckets(dense, dense[..., None]) is None  # nothing to save
+    assert transformer.row_buckets(element_mask[:40], point_mask[:40]) is None  # too few rows
+    assert transformer.row_buckets(element_mask & False, point_mask & False) is None
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    assert transformer.row_buckets(element_mask, point_mask) is None  # traced programs stay padded
+
+
+@pytest.mark.parametrize(
+    "p, kw, prefix",
+    [
+        (1, {"depth": 1, "num_heads": 1}, True),
+        (1, {"cond_dim": 8}, False),
+        (6, {"neighbours": 3, "num_classes": 3}, False),
+        (6, {"neighbours": 2, "context_polylines": True}, True),
+    ],
+    ids=["sets", "sets-cond-scattered", "polylines-neighbours-classes", "polylines-context"],
+)
+def test_bucketed_rows_give_the_one_pass_output(monkeypatch, p, kw, prefix):
+    config = DenoiserConfig(
+        kind="transformer", latent_dim=2, hidden_dim=16, num_heads=kw.pop("num_heads", 2), **kw
+    )
+    model = moved_off_identity(config)
+    x, element_mask, point_mask = many_rows(p=p, prefix=prefix)
+    b, n = element_mask.shape
+    t = torch.randint(0, 20, (b,))  # a step per row: each group must take its own rows' steps
+    extra = {}
+    if config.num_classes:
+        extra["element_class"] = torch.randint(0, 3, (b, n))
+    if config.cond_dim:
+        extra["cond"], extra["cond_mask"] = torch.randn(b, 3, 8), torch.rand(b, 3) < 0.8
+    if config.context_polylines:
+        extra["context_polylines"], extra["context_mask"] = torch.randn(b, 4, 5, 2), torch.rand(b, 4, 5) < 0.7
+    x.requires_grad_(True)
+    calls = []
+    original = transformer.row_buckets
+    monkeypatch.setattr(transformer, "row_buckets", lambda *a: calls.append(original(*a)) or calls[-1])
+    cut = model(x, t, element_mask, point_mask, **extra)
+    (grad_cut,) = torch.autograd.grad(cut.square().sum(), x)
+    assert calls[0] is not None  # the bucketed path ran
+    monkeypatch.setattr(transformer, "BUCKET_MAX", 1)  # one pass
+    full = model(x, t, element_mask, point_mask, **extra)
+    (grad_full,) = torch.autograd.grad(full.square().sum(), x)
+    assert calls[-1] is None and full.abs().max() > 1e-2
+    torch.testing.assert_close(cut, full, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(grad_cut, grad_full, atol=1e-5, rtol=1e-4)
+
+
+def test_a_group_cut_short_of_its_reach_would_change_the_output(monkeypatch):
+    """The test above can fail: a group that drops its last valid element reads a different set."""
+    model = moved_off_identity(DenoiserConfig(kind="transformer", latent_dim=2, hidden_dim=16, num_heads=2))
+    x, element_mask, point_mask = many_rows()
+    t = torch.full((x.size(0),), 5)
+    original = transformer.row_buckets
+    with torch.no_grad():
+        right = model(x, t, element_mask, point_mask)
+        monkeypatch.setattr(
+            transformer, "row_buckets", lambda *a: [(r, max(n_k - 1, 1), p_k) for r, n_k, p_k in original(*a)]
+        )
+        wrong = model(x, t, element_mask, point_mask)
+    assert not torch.allclose(right, wrong, atol=1e-3)
