@@ -29,6 +29,7 @@ disturbed call is the closest to the intrinsic cost. At 1 and 2 threads
 
     python benchmarks/qcnet_cost.py [--repeats 5] [--old] [--out runs/qcnet_cost.json]
     python benchmarks/qcnet_cost.py --stages pl2pl all --one-pass   # the row groups on and off
+    python benchmarks/qcnet_cost.py --stages pl2pl all --inducing 4 8  # pl2pl's set attention, cheaper
     python benchmarks/qcnet_cost.py --quick          # smoke test: one map, 1 thread, 1 repeat
     python benchmarks/qcnet_cost.py --quality map predict --predict-quick --seeds 0 1 2
 
@@ -341,7 +342,7 @@ def resolved(encoder: QCNetMapEncoder, configs: dict[str, dict], fit: HeteroData
             out[cname][s] = {
                 k: v
                 for k, v in d.to_dict().items()
-                if k in ("kind", "hidden_dim", "depth", "num_heads", "channel_mult")
+                if k in ("kind", "hidden_dim", "depth", "num_heads", "channel_mult", "set_inducing")
             }
     return out
 
@@ -353,6 +354,8 @@ def run_cost(args, maps: list[tuple[str, HeteroData]]) -> dict:
     configs = {"old": OLD_DEFAULTS, "new": NEW_DEFAULTS} if args.old else {"new": NEW_DEFAULTS}
     if args.one_pass:
         configs[ONE_PASS] = NEW_DEFAULTS
+    for m in args.inducing or ():
+        configs[f"new, pl2pl {m} inducing"] = {**NEW_DEFAULTS, "pl2pl": {"set_inducing": m}}
     stage_sets = [s for s in STAGE_SETS if stage_name(s) in args.stages]
     threads = (1,) if args.quick else tuple(args.threads)
     repeats = 1 if args.quick else args.repeats
@@ -586,6 +589,13 @@ def main() -> None:
         choices=[stage_name(s) for s in STAGE_SETS],
         default=[stage_name(s) for s in STAGE_SETS],
         help="only these stage sets",
+    )
+    parser.add_argument(
+        "--inducing",
+        type=int,
+        nargs="+",
+        metavar="M",
+        help="also time the new defaults with pl2pl's set attention through M inducing tokens",
     )
     parser.add_argument(
         "--one-pass",

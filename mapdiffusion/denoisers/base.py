@@ -35,6 +35,10 @@ class DenoiserConfig:
             elements, this many (needs ``neighbours >= 1``).
         context_polylines: the neighbour layer also reads context polylines given to ``forward``
             (e.g. the tracks of the agents observed in the scene, encoded like the map).
+        set_inducing: the Transformer's attention across elements: 0 attends over every element
+            (cost ``N²`` per row); ``m > 0`` attends through ``m`` learned inducing tokens (Set
+            Transformer's ISAB: the tokens read the elements, the elements read the tokens; cost
+            ``2·N·m``), still permutation-equivariant.
     """
 
     kind: str = "transformer"
@@ -50,6 +54,7 @@ class DenoiserConfig:
     neighbour_scale: float = 0.1
     neighbour_ends: int = 0
     context_polylines: bool = False
+    set_inducing: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "channel_mult", tuple(int(c) for c in self.channel_mult))
@@ -64,6 +69,13 @@ class DenoiserConfig:
             raise ValueError(f"neighbours must be >= 0, got {self.neighbours}")
         if not self.neighbour_scale > 0:
             raise ValueError(f"neighbour_scale must be > 0, got {self.neighbour_scale}")
+        if self.set_inducing < 0 or self.set_inducing == 1:
+            raise ValueError(
+                f"set_inducing must be 0 or >= 2, got {self.set_inducing} (with one token the "
+                "elements' queries go unused: a softmax over one key is 1)"
+            )
+        if self.set_inducing and self.kind != "transformer":
+            raise ValueError(f"set_inducing applies to the transformer core, got kind={self.kind!r}")
         if self.neighbour_ends < 0:
             raise ValueError(f"neighbour_ends must be >= 0, got {self.neighbour_ends}")
         if self.neighbour_ends and not self.neighbours:

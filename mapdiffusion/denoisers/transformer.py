@@ -72,12 +72,18 @@ class MapBlock(nn.Module):
     element mask and no positional encoding (permutation-equivariant), and broadcasts the result
     back to the element's points. Condition tokens are read by the element tokens the same way.
 
+    With ``inducing = m > 0`` the element step goes through ``m`` learned tokens instead
+    (ISAB, Lee et al. 2019): they read the valid elements, then every element reads them; the
+    output still does not depend on the elements' order, at ``2·N·m`` instead of ``N²``.
+
     Shapes:
         x ``(B, N, P, H)``, c ``(B, H)`` step embedding → ``(B, N, P, H)``.
     """
 
-    def __init__(self, dim: int, num_heads: int, cond_dim: int, dropout: float) -> None:
+    def __init__(self, dim: int, num_heads: int, cond_dim: int, dropout: float, inducing: int = 0) -> None:
         super().__init__()
+        self.inducing = nn.Parameter(torch.randn(inducing, dim) * dim**-0.5) if inducing else None
+        self.induced_attn = MaskedAttention(dim, num_heads) if inducing else None
         self.has_cond = cond_dim > 0
         n_sub = 4 if self.has_cond else 3
         self.norms = nn.ModuleList([nn.LayerNorm(dim, elementwise_affine=False) for _ in range(n_sub)])
@@ -102,7 +108,7 @@ class MapBlock(nn.Module):
         # across the unordered elements of the scene
         shift, scale, gate = mods[1]
         e = masked_mean(_modulate(self.norms[1](x), shift, scale), point_mask, dim=2)
-        x = x + gate * self.elem_attn(e, e, element_mask)[:, :, None]
+        x = x + gate * self._across(e, element_mask)[:, :, None]
         if self.cross_attn is not None:
             shift, scale, gate = mods[3]
             e = masked_mean(_modulate(self.norms[3](x), shift, scale), point_mask, dim=2)
@@ -110,6 +116,16 @@ class MapBlock(nn.Module):
                 x = x + gate * self.cross_attn(e, cond, cond_mask)[:, :, None]
         shift, scale, gate = mods[2]
         return x + gate * self.mlp(_modulate(self.norms[2](x), shift, scale))
+
+    def _across(self, e: torch.Tensor, element_mask: torch.Tensor) -> torch.Tensor:
+        """Element tokens ``(B, N, H)`` attend across the scene: over every element, or through
+        the inducing tokens."""
+        if self.inducing is None:
+            return self.elem_attn(e, e, element_mask)
+        b = e.size(0)
+        tokens = self.induced_attn(self.inducing.to(e.dtype).expand(b, -1, -1), e, element_mask)
+        out = self.elem_attn(e, tokens, element_mask.new_ones(b, tokens.size(1)))
+        return out * element_mask.any(-1)[:, None, None].to(out.dtype)  # a row with no element reads nothing
 
 
 class TransformerDenoiser(Denoiser):
@@ -129,7 +145,10 @@ class TransformerDenoiser(Denoiser):
         self.class_emb = nn.Embedding(config.num_classes, h) if config.num_classes else None
         self.neighbours = self._neighbour_layer(h)
         self.blocks = nn.ModuleList(
-            [MapBlock(h, config.num_heads, config.cond_dim, config.dropout) for _ in range(config.depth)]
+            [
+                MapBlock(h, config.num_heads, config.cond_dim, config.dropout, config.set_inducing)
+                for _ in range(config.depth)
+            ]
         )
         self.out_norm = nn.LayerNorm(h, elementwise_affine=False)
         self.out_ada = nn.Sequential(nn.SiLU(), nn.Linear(h, 2 * h))

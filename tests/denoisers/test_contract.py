@@ -17,6 +17,9 @@ VARIANTS = [
         ("neighbours+context", dict(neighbours=4, num_classes=4, context_polylines=True)),
         ("neighbours+ends", dict(neighbours=4, neighbour_ends=2, num_classes=4)),
     ]
+] + [
+    pytest.param(dict(kind="transformer", set_inducing=m, **extra), id=f"transformer-inducing{m}-{name}")
+    for m, name, extra in [(3, "plain", {}), (2, "cond+classes", dict(cond_dim=6, num_classes=4))]
 ]
 B, N, P, D, M = 3, 5, 9, 2, 4
 
@@ -193,3 +196,25 @@ def test_fresh_core_outputs_zero_residual(variant):
     model = build_denoiser(DenoiserConfig(latent_dim=D, hidden_dim=32, depth=1, **variant))
     x, t, kw = _inputs(variant)
     assert torch.equal(model(x, t, **kw), torch.zeros_like(x))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(set_inducing=-1), "set_inducing must be 0 or >= 2"),
+        (dict(set_inducing=1), "queries go unused"),
+        (dict(kind="unet1d", set_inducing=4), "applies to the transformer core"),
+    ],
+)
+def test_bad_set_inducing_names_the_field(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        DenoiserConfig(**kwargs)
+
+
+def test_inducing_tokens_replace_the_full_set_attention():
+    """The inducing path is what runs (its own weights get gradients), and it computes something else."""
+    full, induced = _model({"kind": "transformer"}), _model({"kind": "transformer", "set_inducing": 3})
+    assert induced.blocks[0].inducing.shape == (3, 32) and full.blocks[0].inducing is None
+    induced.load_state_dict(full.state_dict(), strict=False)  # every shared weight equal
+    x, t, kw = _inputs({})
+    assert not torch.allclose(full(x, t, **kw), induced(x, t, **kw), atol=1e-4)
