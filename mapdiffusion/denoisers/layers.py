@@ -37,6 +37,12 @@ class TimestepEmbedder(nn.Module):
         return self.mlp(sinusoidal_embedding(t, self.frequency_dim).to(self.mlp[0].weight.dtype))
 
 
+def valid_reach(valid: torch.Tensor) -> torch.Tensor:
+    """How far the valid entries of each row reach: 1 + the index of the last True along the last
+    dim, 0 where there is none. Shapes: ``(..., L)`` bool → ``(...)`` int."""
+    return (valid * torch.arange(1, valid.size(-1) + 1, device=valid.device)).amax(-1)
+
+
 def masked_mean(x: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
     """Mean of ``x`` over ``dim`` counting only ``mask``-ed entries (0 where none is valid).
 

@@ -7,7 +7,13 @@ from einops import rearrange
 from torch import nn
 
 from mapdiffusion.denoisers.base import Denoiser, DenoiserConfig
-from mapdiffusion.denoisers.layers import MaskedAttention, TimestepEmbedder, masked_mean, sinusoidal_embedding
+from mapdiffusion.denoisers.layers import (
+    MaskedAttention,
+    TimestepEmbedder,
+    masked_mean,
+    sinusoidal_embedding,
+    valid_reach,
+)
 
 
 def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -48,8 +54,7 @@ def row_buckets(element_mask: torch.Tensor, point_mask: torch.Tensor) -> list[tu
     if count < 2:
         return None
     valid = point_mask & element_mask[..., None]
-    n_reach = (valid.any(2) * torch.arange(1, n + 1, device=valid.device)).amax(1)
-    p_reach = (valid.any(1) * torch.arange(1, p + 1, device=valid.device)).amax(1)
+    n_reach, p_reach = valid_reach(valid.any(2)), valid_reach(valid.any(1))
     size = n_reach * p_reach
     order = torch.argsort(size, stable=True)
     order = order[size[order] > 0]  # rows with no valid point take no pass (their output is masked)
@@ -124,8 +129,7 @@ class MapBlock(nn.Module):
             return self.elem_attn(e, e, element_mask)
         b = e.size(0)
         tokens = self.induced_attn(self.inducing.to(e.dtype).expand(b, -1, -1), e, element_mask)
-        out = self.elem_attn(e, tokens, element_mask.new_ones(b, tokens.size(1)))
-        return out * element_mask.any(-1)[:, None, None].to(out.dtype)  # a row with no element reads nothing
+        return self.elem_attn(e, tokens, element_mask.new_ones(b, tokens.size(1)))  # padded rows masked later
 
 
 class TransformerDenoiser(Denoiser):

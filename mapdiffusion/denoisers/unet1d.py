@@ -8,7 +8,7 @@ from einops import rearrange
 from torch import nn
 
 from mapdiffusion.denoisers.base import Denoiser, DenoiserConfig
-from mapdiffusion.denoisers.layers import ElementContext, TimestepEmbedder, masked_mean
+from mapdiffusion.denoisers.layers import ElementContext, TimestepEmbedder, masked_mean, valid_reach
 
 
 class ChannelNorm(nn.Module):
@@ -220,7 +220,7 @@ class PackedRows:
     def __init__(self, valid: torch.Tensor, multiple: int) -> None:
         g, full = valid.shape
         device = valid.device
-        reach = (valid * torch.arange(1, full + 1, device=device)).amax(-1)
+        reach = valid_reach(valid)
         cut = (reach + multiple - 1) // multiple * multiple
         span = torch.where(cut > 0, cut + multiple, 0)
         start = torch.cumsum(span, 0) - span

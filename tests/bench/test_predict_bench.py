@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -429,7 +430,7 @@ def _run_folder(root, name, seeds, variants, horizon=3.0, **config):
         for s in seeds
         for subset in ("all", "turning")
     ]
-    cfg = {**json.loads(json.dumps(pb.asdict(pb.PredictBenchConfig()), default=float)), **config}
+    cfg = {**json.loads(json.dumps(dataclasses.asdict(pb.PredictBenchConfig()), default=float)), **config}
     cfg |= {"seeds": list(seeds), "horizons": [horizon], "variants": [v.name for v in variants]}
     result = {
         "config": cfg,
