@@ -82,6 +82,13 @@ def main() -> None:
     parser.add_argument("--trust", nargs="+", type=int, default=[0], help="1: with a trust head")
     parser.add_argument("--tangent", nargs="+", type=float, default=[0.0], help="tangent loss weights")
     parser.add_argument("--smooth", nargs="+", type=int, default=[1], help="1: smoothing candidates (trust)")
+    parser.add_argument(
+        "--smoothing-unit",
+        nargs="+",
+        default=["length"],
+        choices=["length", "point"],
+        help="λ in m³ or per point",
+    )
     args = parser.parse_args()
     cfg = BenchConfig()
     refs = split_scenes(discover_scenes(args.data), "train", womd=False)
@@ -113,8 +120,10 @@ def main() -> None:
     tune = simulate(tune_set, 1.0, seed=cfg.seed + 7, false_positive_rate=0.0)
     nt = tune_set.gt.shape[1]
     spline = tune_baseline(Baseline.SPLINE, tune.online[:, :nt], tune_set.gt, tune.joint)
-    smoothing = mm.choose_smoothing(tune.online[:, :nt], tune_set.gt, tune.joint)
-    print(f"smoothing candidates' λ (tuned on training maps): {smoothing:g}")
+    smoothing = {
+        u: mm.choose_smoothing(tune.online[:, :nt], tune_set.gt, tune.joint, u) for u in args.smoothing_unit
+    }
+    print(f"smoothing candidates' λ (tuned on training maps): {smoothing}")
     rows.append(
         scored(
             "smoothing spline",
@@ -122,16 +131,17 @@ def main() -> None:
         )
     )
     grid = [
-        (steps, k, ends, trust, tangent, smooth)
+        (steps, k, ends, trust, tangent, smooth, unit)
         for steps in args.steps
         for k in args.neighbours
         for ends in args.ends
         for trust in args.trust
         for tangent in args.tangent
         for smooth in (args.smooth if trust else [0])
+        for unit in (args.smoothing_unit if smooth else args.smoothing_unit[:1])
         if k or not ends
     ]
-    for steps, k, ends, trust, tangent, smooth in grid:
+    for steps, k, ends, trust, tangent, smooth, unit in grid:
         name = f"{args.core}/steps={steps}/neighbours={k}" + ("+tracks" if args.tracks and k else "")
         name += f"/ends={ends}" if ends else ""
         name += f"/rotate={args.rotate:g}" if args.rotate else ""
@@ -139,7 +149,7 @@ def main() -> None:
         name += f"/draws={args.draws}" if args.draws != cfg.num_draws else ""
         name += f"/lr={args.lr:g}" if args.lr != cfg.lr else ""
         name += f"/seed={args.seed}" if args.seed != cfg.seed else ""
-        name += ("/trust+smooth" if smooth else "/trust") if trust else ""
+        name += (f"/trust+smooth({unit})" if smooth else "/trust") if trust else ""
         name += f"/tangent={tangent:g}" if tangent else ""
         method = mm.LearnedMethod(
             name,
@@ -151,7 +161,9 @@ def main() -> None:
             tangent_weight=tangent,
         )
         torch.manual_seed(args.seed)  # the initial weights, as bench-map seeds them
-        model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth, smoothing if smooth else 0.0)
+        model = mm.build_model(
+            method, t_trunc, cfg.hidden_dim, cfg.depth, smoothing[unit] if smooth else 0.0, unit
+        )
         start = time.perf_counter()
         mm.train_model(
             model,

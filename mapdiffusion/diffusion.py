@@ -21,7 +21,7 @@ from mapdiffusion.config import MapDiffusionConfig
 from mapdiffusion.denoisers import build_denoiser
 from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_REFINED, TrustHead
 from mapdiffusion.schedules import NoiseSchedule, Prediction, Truncation, from_x0
-from mapdiffusion.smoothing import whittaker_smooth
+from mapdiffusion.smoothing import length_lambda, whittaker_smooth
 
 
 @dataclass(frozen=True)
@@ -361,8 +361,12 @@ class MapDiffusion(nn.Module):
 
     def _smooth(self, z: torch.Tensor, point_mask: torch.Tensor) -> torch.Tensor:
         """The smoothing-spline candidate: the linear latent channels smoothed along P."""
-        n_lin = len(self.codec.linear_dims)
-        lin = whittaker_smooth(z[..., :n_lin], point_mask, self.config.trust.smoothing)
+        n_lin, trust = len(self.codec.linear_dims), self.config.trust
+        lam = trust.smoothing
+        if trust.smoothing_unit == "length" and lam > 0:
+            physical = z[..., :n_lin] * torch.tensor(self.codec.scale, dtype=z.dtype, device=z.device)
+            lam = length_lambda(physical, point_mask, lam)
+        lin = whittaker_smooth(z[..., :n_lin], point_mask, lam)
         return torch.cat([lin, z[..., n_lin:]], dim=-1)
 
     def _candidates(self, z: torch.Tensor, refined: torch.Tensor, point_mask: torch.Tensor) -> torch.Tensor:

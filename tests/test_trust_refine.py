@@ -8,17 +8,17 @@ from hypothesis import strategies as st
 
 from mapdiffusion import DenoiserConfig, MapDiffusion, MapDiffusionConfig, TrustConfig, cartesian
 from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_ONLINE, SMOOTHED_REFINED
-from mapdiffusion.smoothing import whittaker_smooth
+from mapdiffusion.smoothing import length_lambda, whittaker_smooth
 
 
-def _model(kind="transformer", randomise=True, trust=True, seed=0, smoothing=0.0):
+def _model(kind="transformer", randomise=True, trust=True, seed=0, smoothing=0.0, unit="length"):
     torch.manual_seed(seed)
     model = MapDiffusion(
         MapDiffusionConfig(
             codec=cartesian(),
             denoiser=DenoiserConfig(kind=kind, hidden_dim=32, depth=1, num_classes=3),
             t_trunc=20,
-            trust=TrustConfig(hidden_dim=16, smoothing=smoothing) if trust else None,
+            trust=TrustConfig(hidden_dim=16, smoothing=smoothing, smoothing_unit=unit) if trust else None,
         )
     )
     if randomise:
@@ -171,6 +171,17 @@ def test_tangent_term_sees_shape_not_a_rigid_offset():
         model.loss(online, tangent_weight=-1.0)
 
 
+def test_smoothing_per_length_is_the_default_and_older_configs_keep_theirs():
+    assert TrustConfig(smoothing=1.0).smoothing_unit == "length"
+    cfg = _model(smoothing=1.0).config
+    assert MapDiffusionConfig.from_dict(cfg.to_dict()).trust.smoothing_unit == "length"
+    legacy = cfg.to_dict()
+    del legacy["trust"]["smoothing_unit"]  # a checkpoint written before the option
+    assert MapDiffusionConfig.from_dict(legacy).trust.smoothing_unit == "point"
+    with pytest.raises(ValueError, match=r"smoothing_unit must be one of \('length', 'point'\), got 'metre'"):
+        TrustConfig(smoothing=1.0, smoothing_unit="metre")
+
+
 def test_checkpoint_round_trip_keeps_the_head(tmp_path):
     model = _model()
     with torch.no_grad():
@@ -183,16 +194,21 @@ def test_checkpoint_round_trip_keeps_the_head(tmp_path):
     assert torch.equal(a.refined, b.refined) and torch.equal(a.spread, b.spread)
 
 
+@pytest.mark.parametrize("unit", ["length", "point"])
 @pytest.mark.parametrize("start", ["deterministic", "noised"])
-def test_smoothing_candidates_return_the_smoothed_online_map_or_refinement(start):
-    model = _model(smoothing=10.0)
+def test_smoothing_candidates_return_the_smoothed_online_map_or_refinement(start, unit):
+    model = _model(smoothing=10.0, unit=unit)
     online = _map()
     pm = torch.ones(online.shape[:3], dtype=torch.bool)
+
+    def smooth(x):  # the codec is Cartesian: its physical units are the map's metres
+        return whittaker_smooth(x, pm, length_lambda(x, pm, 10.0) if unit == "length" else 10.0)
+
     gen = lambda: torch.Generator().manual_seed(2)  # noqa: E731
     _choose(model, SMOOTHED_ONLINE)
     out = model.refine(online, num_steps=2, start=start, generator=gen())
     assert out.refined_elements.all() and (out.choice == SMOOTHED_ONLINE).all()
-    torch.testing.assert_close(out.refined, whittaker_smooth(online, pm, 10.0), rtol=0, atol=1e-4)
+    torch.testing.assert_close(out.refined, smooth(online), rtol=0, atol=1e-4)
     sampled = model.sample(online, num_samples=3, generator=gen())
     assert (sampled.spread == 0).all()
     torch.testing.assert_close(sampled.mean, out.refined, rtol=0, atol=1e-6)
@@ -200,7 +216,7 @@ def test_smoothing_candidates_return_the_smoothed_online_map_or_refinement(start
     plain = model.refine(online, num_steps=2, start=start, generator=gen()).refined
     _choose(model, SMOOTHED_REFINED)
     out = model.refine(online, num_steps=2, start=start, generator=gen())
-    torch.testing.assert_close(out.refined, whittaker_smooth(plain, pm, 10.0), rtol=0, atol=1e-4)
+    torch.testing.assert_close(out.refined, smooth(plain), rtol=0, atol=1e-4)
 
 
 def test_the_head_learns_to_smooth_a_jittered_map_it_cannot_refine():

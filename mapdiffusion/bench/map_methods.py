@@ -14,7 +14,7 @@ import torch
 from mapdiffusion import DenoiserConfig, MapDiffusion, MapDiffusionConfig, cartesian
 from mapdiffusion.bench.map_data import AGENT_DIM, HISTORY_STEPS, PatchSet, agent_polylines
 from mapdiffusion.denoisers.trust import TrustConfig
-from mapdiffusion.smoothing import whittaker_smooth
+from mapdiffusion.smoothing import length_lambda, whittaker_smooth
 
 log = logging.getLogger(__name__)
 
@@ -55,10 +55,11 @@ class LearnedMethod:
 SMOOTHING_GRID = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)
 
 
-def choose_smoothing(online: np.ndarray, gt: np.ndarray, joint: np.ndarray) -> float:
+def choose_smoothing(online: np.ndarray, gt: np.ndarray, joint: np.ndarray, unit: str = "length") -> float:
     """The ``λ`` of the trust head's smoothing candidates: the one of :data:`SMOOTHING_GRID` whose
     smoothed online maps have the lowest mean point distance plus mean segment distance to the
-    ground truth, the error the trust head judges candidates by (training maps only).
+    ground truth, the error the trust head judges candidates by (training maps only). ``unit`` is
+    :attr:`TrustConfig.smoothing_unit <mapdiffusion.TrustConfig>`: ``λ`` in m³ or per point spacing.
 
     Shapes:
         online, gt ``(B, N, P, 2)``; joint ``(B, N)``.
@@ -68,7 +69,7 @@ def choose_smoothing(online: np.ndarray, gt: np.ndarray, joint: np.ndarray) -> f
     gt_t = torch.as_tensor(gt, dtype=torch.float64)
 
     def error(lam: float) -> float:
-        miss = whittaker_smooth(x, pm, lam) - gt_t
+        miss = whittaker_smooth(x, pm, length_lambda(x, pm, lam) if unit == "length" else lam) - gt_t
         seg = torch.diff(miss, dim=2).norm(dim=-1)[pm[..., 1:]].mean()
         return float(miss.norm(dim=-1)[pm].mean() + seg)
 
@@ -77,9 +78,15 @@ def choose_smoothing(online: np.ndarray, gt: np.ndarray, joint: np.ndarray) -> f
 
 
 def build_model(
-    method: LearnedMethod, t_trunc: int, hidden_dim: int, depth: int, smoothing: float = 0.0
+    method: LearnedMethod,
+    t_trunc: int,
+    hidden_dim: int,
+    depth: int,
+    smoothing: float = 0.0,
+    smoothing_unit: str = "length",
 ) -> MapDiffusion:
-    """The refiner of ``method``; ``smoothing`` is the trust head's ``λ`` (trust methods only)."""
+    """The refiner of ``method``; ``smoothing`` is the trust head's ``λ`` in ``smoothing_unit``
+    (trust methods only)."""
     cfg = MapDiffusionConfig(
         codec=cartesian(CODEC_SCALE),
         denoiser=DenoiserConfig(
@@ -96,7 +103,9 @@ def build_model(
             context_polylines=method.tracks,
         ),
         t_trunc=t_trunc,
-        trust=TrustConfig(hidden_dim=hidden_dim, smoothing=smoothing) if method.trust else None,
+        trust=TrustConfig(hidden_dim=hidden_dim, smoothing=smoothing, smoothing_unit=smoothing_unit)
+        if method.trust
+        else None,
     )
     return MapDiffusion(cfg)
 

@@ -40,6 +40,7 @@ from mapdiffusion.denoisers.layers import masked_mean
 CANDIDATES = ("online", "refined", "smoothed online", "smoothed refinement")
 """What the head chooses from, by index; the last two exist only with ``smoothing > 0``."""
 ONLINE, REFINED, SMOOTHED_ONLINE, SMOOTHED_REFINED = range(4)
+SMOOTHING_UNITS = ("length", "point")
 
 
 @dataclass(frozen=True)
@@ -48,18 +49,28 @@ class TrustConfig:
 
     Args:
         hidden_dim: width of its point and element features.
-        smoothing: ``λ`` of the smoothing-spline candidates (per point spacing, on the codec's
-            linear latent channels); 0 offers only the online element and its refinement.
+        smoothing: ``λ`` of the smoothing-spline candidates, on the codec's linear channels; 0
+            offers only the online element and its refinement.
+        smoothing_unit: what ``smoothing`` is per. ``"length"`` (the default): per unit of length
+            cubed, in the codec's physical units (m³ for Cartesian maps), like a cubic smoothing
+            spline over arc length: each element gets ``λ / h³`` per point spacing, ``h`` its mean
+            physical distance between consecutive points (:func:`~mapdiffusion.smoothing.length_lambda`),
+            so a short crossing is smoothed as hard per metre as a long boundary. ``"point"``: per
+            point spacing, the same for every element (checkpoints written before this option
+            load with it).
     """
 
     hidden_dim: int = 64
     smoothing: float = 0.0
+    smoothing_unit: str = "length"
 
     def __post_init__(self) -> None:
         if self.hidden_dim < 1:
             raise ValueError(f"hidden_dim must be >= 1, got {self.hidden_dim}")
         if not (0.0 <= float(self.smoothing) < float("inf")):
             raise ValueError(f"smoothing must be a finite number >= 0, got {self.smoothing!r}")
+        if self.smoothing_unit not in SMOOTHING_UNITS:
+            raise ValueError(f"smoothing_unit must be one of {SMOOTHING_UNITS}, got {self.smoothing_unit!r}")
 
     @property
     def num_candidates(self) -> int:

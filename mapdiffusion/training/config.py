@@ -196,7 +196,7 @@ FIELD_DOCS = {
     "model.scale_m": "codec scale (m): x and y are divided by it, so a patch spans about [-1, 1]",
     "model.t_trunc": "truncation step: training noises up to it, refine starts there",
     "model.trust": "build the trust head (refine only what it trusts; per-point spread in m)",
-    "model.smoothing": "smoothing lambda of the trust head's smoothed candidates",
+    "model.smoothing": "smoothing lambda (m^3, per length as a cubic smoothing spline) of the trust head's smoothed candidates",
     "model.loss_reduction": "'mean' over valid points or 'sum' per scene (see MapDiffusionConfig)",
     "data.root": "(a) a data folder of any layout the readers know; online maps are simulated",
     "data.online": "(b) an online result file (MapTR nuscmap_results.json / StreamMapNet submission_vector.json)",
