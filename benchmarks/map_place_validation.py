@@ -83,6 +83,9 @@ def main() -> None:
     parser.add_argument("--tangent", nargs="+", type=float, default=[0.0], help="tangent loss weights")
     parser.add_argument("--smooth", nargs="+", type=int, default=[1], help="1: smoothing candidates (trust)")
     parser.add_argument(
+        "--geometry", nargs="+", type=int, default=[1], help="1: trust head reads range, length"
+    )
+    parser.add_argument(
         "--smoothing-unit",
         nargs="+",
         default=["length"],
@@ -131,7 +134,7 @@ def main() -> None:
         )
     )
     grid = [
-        (steps, k, ends, trust, tangent, smooth, unit)
+        (steps, k, ends, trust, tangent, smooth, unit, geometry)
         for steps in args.steps
         for k in args.neighbours
         for ends in args.ends
@@ -139,9 +142,10 @@ def main() -> None:
         for tangent in args.tangent
         for smooth in (args.smooth if trust else [0])
         for unit in (args.smoothing_unit if smooth else args.smoothing_unit[:1])
+        for geometry in (args.geometry if trust else args.geometry[:1])
         if k or not ends
     ]
-    for steps, k, ends, trust, tangent, smooth, unit in grid:
+    for steps, k, ends, trust, tangent, smooth, unit, geometry in grid:
         name = f"{args.core}/steps={steps}/neighbours={k}" + ("+tracks" if args.tracks and k else "")
         name += f"/ends={ends}" if ends else ""
         name += f"/rotate={args.rotate:g}" if args.rotate else ""
@@ -151,6 +155,7 @@ def main() -> None:
         name += f"/seed={args.seed}" if args.seed != cfg.seed else ""
         name += (f"/trust+smooth({unit})" if smooth else "/trust") if trust else ""
         name += f"/tangent={tangent:g}" if tangent else ""
+        name += "/no-geometry" if trust and not geometry else ""
         method = mm.LearnedMethod(
             name,
             args.core,
@@ -162,7 +167,13 @@ def main() -> None:
         )
         torch.manual_seed(args.seed)  # the initial weights, as bench-map seeds them
         model = mm.build_model(
-            method, t_trunc, cfg.hidden_dim, cfg.depth, smoothing[unit] if smooth else 0.0, unit
+            method,
+            t_trunc,
+            cfg.hidden_dim,
+            cfg.depth,
+            smoothing[unit] if smooth else 0.0,
+            unit,
+            bool(geometry),
         )
         start = time.perf_counter()
         mm.train_model(

@@ -98,8 +98,8 @@ class MapDiffusionConfig:
     def from_dict(cls, data: dict) -> MapDiffusionConfig:
         data = dict(data)
         trust = data.pop("trust", None)  # absent from checkpoints written before the trust head
-        if trust is not None:  # written before smoothing_unit: those smoothed per point spacing
-            trust = {"smoothing_unit": "point", **trust}
+        if trust is not None:  # written before these options: per-point λ, no geometry features
+            trust = {"smoothing_unit": "point", "geometry": False, **trust}
         return cls(
             trust=None if trust is None else TrustConfig(**trust),
             codec=codec_from_dict(data.pop("codec")),

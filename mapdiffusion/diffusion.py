@@ -124,7 +124,14 @@ class MapDiffusion(nn.Module):
             sigma = self.noise_scale()
             physical = math.sqrt(sum(s * s for s in self.codec.scale)) if self.codec.linear_dims else 1.0
             num_classes = cfg.denoiser.num_classes
-            self.trust = TrustHead(cfg.trust, self.codec.latent_dim, num_classes, sigma, sigma * physical)
+            self.trust = TrustHead(
+                cfg.trust,
+                self.codec.latent_dim,
+                num_classes,
+                sigma,
+                sigma * physical,
+                len(self.codec.linear_dims),
+            )
 
     # ------------------------------------------------------------------ inputs
     def _prepare(self, name, x, element_mask, point_mask):

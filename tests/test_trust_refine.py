@@ -1,6 +1,8 @@
 """The trust head inside ``MapDiffusion``: elements judged clean come back exactly, an oracle gate
 reproduces the oracle refinement, and the head is trained without changing the denoiser."""
 
+import dataclasses
+
 import pytest
 import torch
 from hypothesis import given, settings
@@ -176,8 +178,17 @@ def test_smoothing_per_length_is_the_default_and_older_configs_keep_theirs():
     cfg = _model(smoothing=1.0).config
     assert MapDiffusionConfig.from_dict(cfg.to_dict()).trust.smoothing_unit == "length"
     legacy = cfg.to_dict()
-    del legacy["trust"]["smoothing_unit"]  # a checkpoint written before the option
-    assert MapDiffusionConfig.from_dict(legacy).trust.smoothing_unit == "point"
+    del legacy["trust"]["smoothing_unit"], legacy["trust"]["geometry"]  # written before the options
+    old = MapDiffusionConfig.from_dict(legacy)
+    assert old.trust.smoothing_unit == "point" and old.trust.geometry is False
+    # so the head has the input width its saved weights were written with
+    widths = {
+        g: MapDiffusion(dataclasses.replace(old, trust=TrustConfig(hidden_dim=16, geometry=g)))
+        for g in (False, True)
+    }
+    latent = cfg.codec.latent_dim
+    assert widths[False].trust.point[0].in_features == 4 * latent + 3
+    assert widths[True].trust.point[0].in_features == 4 * latent + 5
     with pytest.raises(ValueError, match=r"smoothing_unit must be one of \('length', 'point'\), got 'metre'"):
         TrustConfig(smoothing=1.0, smoothing_unit="metre")
 

@@ -84,9 +84,10 @@ def build_model(
     depth: int,
     smoothing: float = 0.0,
     smoothing_unit: str = "length",
+    geometry: bool = True,
 ) -> MapDiffusion:
-    """The refiner of ``method``; ``smoothing`` is the trust head's ``λ`` in ``smoothing_unit``
-    (trust methods only)."""
+    """The refiner of ``method``; ``smoothing`` is the trust head's ``λ`` in ``smoothing_unit``,
+    ``geometry`` its :attr:`TrustConfig.geometry <mapdiffusion.TrustConfig>` (trust methods only)."""
     cfg = MapDiffusionConfig(
         codec=cartesian(CODEC_SCALE),
         denoiser=DenoiserConfig(
@@ -103,7 +104,9 @@ def build_model(
             context_polylines=method.tracks,
         ),
         t_trunc=t_trunc,
-        trust=TrustConfig(hidden_dim=hidden_dim, smoothing=smoothing, smoothing_unit=smoothing_unit)
+        trust=TrustConfig(
+            hidden_dim=hidden_dim, smoothing=smoothing, smoothing_unit=smoothing_unit, geometry=geometry
+        )
         if method.trust
         else None,
     )

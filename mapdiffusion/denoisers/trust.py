@@ -58,11 +58,17 @@ class TrustConfig:
             so a short crossing is smoothed as hard per metre as a long boundary. ``"point"``: per
             point spacing, the same for every element (checkpoints written before this option
             load with it).
+        geometry: also read, per point, its range (the norm of the linear latent channels) and the
+            log of its element's latent length. The error of an online map grows with range, and a
+            truncated element's error with its length; a small head trained beside the denoiser
+            does not work these out from the raw coordinates (checkpoints written before this
+            option load without it).
     """
 
     hidden_dim: int = 64
     smoothing: float = 0.0
     smoothing_unit: str = "length"
+    geometry: bool = True
 
     def __post_init__(self) -> None:
         if self.hidden_dim < 1:
@@ -107,6 +113,8 @@ class TrustHead(nn.Module):
         feature_scale: latent length that maps to 1 in its inputs (the noise scale at
             ``t_trunc``: corrections and roughness are that small).
         spread_scale: the physical length its spread starts at (the noise scale in physical units).
+        num_linear: the leading latent channels that are lengths (the codec's linear channels), for
+            the range feature; all of them by default.
     """
 
     def __init__(
@@ -116,13 +124,18 @@ class TrustHead(nn.Module):
         num_classes: int,
         feature_scale: float,
         spread_scale: float,
+        num_linear: int | None = None,
     ) -> None:
         super().__init__()
         self.config = config
         h = config.hidden_dim
         self.feature_scale = float(feature_scale)
         self.log_spread_offset = float(torch.log(torch.tensor(spread_scale)))
-        self.point = nn.Sequential(nn.Linear(4 * latent_dim + 3, h), nn.GELU(), nn.Linear(h, h), nn.GELU())
+        self.num_linear = latent_dim if num_linear is None else int(num_linear)
+        extra = 5 if config.geometry else 3
+        self.point = nn.Sequential(
+            nn.Linear(4 * latent_dim + extra, h), nn.GELU(), nn.Linear(h, h), nn.GELU()
+        )
         self.class_emb = nn.Embedding(num_classes, 2 * h) if num_classes else None
         self.element = nn.Sequential(nn.Linear(4 * h, h), nn.GELU(), nn.Linear(h, h), nn.GELU())
         self.choice = nn.Linear(h, config.num_candidates)
@@ -143,7 +156,10 @@ class TrustHead(nn.Module):
         along = torch.linspace(0.0, 1.0, p, dtype=z.dtype, device=z.device).expand(b, n, p)[..., None]
         d1 = _first_difference(z, pm)
         length = d1[..., :-1, :].norm(dim=-1).sum(-1)[..., None, None].expand(b, n, p, 1)
-        feats = torch.cat([z, d1, correction / s, _second_difference(z, pm) / s, size, along, length], dim=-1)
+        parts = [z, d1, correction / s, _second_difference(z, pm) / s, size, along, length]
+        if self.config.geometry:
+            parts += [z[..., : self.num_linear].norm(dim=-1, keepdim=True), torch.log1p(length)]
+        feats = torch.cat(parts, dim=-1)
         h = self.point(feats.masked_fill(~pm[..., None], 0.0))
         big = torch.finfo(h.dtype).max
         pooled_max = h.masked_fill(~pm[..., None], -big).amax(2)
