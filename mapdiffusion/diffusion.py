@@ -19,9 +19,8 @@ from mapdiffusion._validation import (
 )
 from mapdiffusion.config import MapDiffusionConfig
 from mapdiffusion.denoisers import build_denoiser
-from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_REFINED, TrustHead
+from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_REFINED, TrustHead, smoothed
 from mapdiffusion.schedules import NoiseSchedule, Prediction, Truncation, from_x0
-from mapdiffusion.smoothing import length_lambda, whittaker_smooth
 
 
 @dataclass(frozen=True)
@@ -366,21 +365,11 @@ class MapDiffusion(nn.Module):
         logits, log_spread = self.trust(z, x0 - z, masks[0], masks[1], masks[4])
         return x0, logits, log_spread
 
-    def _smooth(self, z: torch.Tensor, point_mask: torch.Tensor) -> torch.Tensor:
-        """The smoothing-spline candidate: the linear latent channels smoothed along P."""
-        n_lin, trust = len(self.codec.linear_dims), self.config.trust
-        lam = trust.smoothing
-        if trust.smoothing_unit == "length" and lam > 0:
-            physical = z[..., :n_lin] * torch.tensor(self.codec.scale, dtype=z.dtype, device=z.device)
-            lam = length_lambda(physical, point_mask, lam)
-        lin = whittaker_smooth(z[..., :n_lin], point_mask, lam)
-        return torch.cat([lin, z[..., n_lin:]], dim=-1)
-
     def _candidates(self, z: torch.Tensor, refined: torch.Tensor, point_mask: torch.Tensor) -> torch.Tensor:
         """``(B, N, C, P, D)``: the latent of each candidate, in the order of ``CANDIDATES``."""
         cands = [z, refined]
         if self.config.trust.smoothing > 0:
-            cands += [self._smooth(z, point_mask), self._smooth(refined, point_mask)]
+            cands += [smoothed(c, point_mask, self.config.trust, self.codec.scale) for c in (z, refined)]
         return torch.stack(cands, dim=2)
 
     @staticmethod

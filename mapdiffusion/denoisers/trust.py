@@ -36,6 +36,7 @@ from einops import rearrange
 from torch import nn
 
 from mapdiffusion.denoisers.layers import masked_mean
+from mapdiffusion.smoothing import length_lambda, whittaker_smooth
 
 CANDIDATES = ("online", "refined", "smoothed online", "smoothed refinement")
 """What the head chooses from, by index; the last two exist only with ``smoothing > 0``."""
@@ -101,6 +102,23 @@ def _second_difference(z: torch.Tensor, point_mask: torch.Tensor) -> torch.Tenso
     inner = point_mask[..., :-2] & point_mask[..., 1:-1] & point_mask[..., 2:]
     d2[..., 1:-1, :] = (z[..., :-2, :] - 2 * z[..., 1:-1, :] + z[..., 2:, :]) * inner[..., None].to(z.dtype)
     return d2
+
+
+def smoothed(
+    z: torch.Tensor, point_mask: torch.Tensor, config: TrustConfig, scale: tuple[float, ...]
+) -> torch.Tensor:
+    """A smoothing candidate: the first ``len(scale)`` (linear) latent channels of ``z`` smoothed
+    along P with ``config.smoothing`` in ``config.smoothing_unit``; ``scale`` is the codec's
+    physical unit per latent unit of each of those channels, for the spacing of ``"length"``.
+
+    Shapes:
+        z ``(B, N, P, D)``, point_mask ``(B, N, P)`` → ``(B, N, P, D)``.
+    """
+    n_lin, lam = len(scale), config.smoothing
+    if config.smoothing_unit == "length" and lam > 0:
+        physical = z[..., :n_lin] * torch.tensor(scale, dtype=z.dtype, device=z.device)
+        lam = length_lambda(physical, point_mask, lam)
+    return torch.cat([whittaker_smooth(z[..., :n_lin], point_mask, lam), z[..., n_lin:]], dim=-1)
 
 
 class TrustHead(nn.Module):
