@@ -80,6 +80,9 @@ def main() -> None:
     parser.add_argument("--draws", type=int, default=BenchConfig.num_draws, help="online maps per patch")
     parser.add_argument("--clean", type=float, default=0.1, help="share of clean training draws")
     parser.add_argument("--trust", nargs="+", type=int, default=[0], help="1: with a trust head")
+    parser.add_argument(
+        "--spread-steps", type=int, default=BenchConfig.spread_steps, help="spread stage (trust; 0: none)"
+    )
     parser.add_argument("--tangent", nargs="+", type=float, default=[0.0], help="tangent loss weights")
     parser.add_argument("--smooth", nargs="+", type=int, default=[1], help="1: smoothing candidates (trust)")
     parser.add_argument(
@@ -156,6 +159,9 @@ def main() -> None:
         name += (f"/trust+smooth({unit})" if smooth else "/trust") if trust else ""
         name += f"/tangent={tangent:g}" if tangent else ""
         name += "/no-geometry" if trust and not geometry else ""
+        name += (
+            f"/spread-steps={args.spread_steps}" if trust and args.spread_steps != cfg.spread_steps else ""
+        )
         method = mm.LearnedMethod(
             name,
             args.core,
@@ -189,6 +195,20 @@ def main() -> None:
             deterministic_fraction=cfg.deterministic_fraction,
             rotation_deg=args.rotate,
         )
+        if trust and args.spread_steps:
+            lr = args.lr * mm.SPREAD_LR_FACTOR
+            mm.fit_spread(
+                model,
+                method,
+                train,
+                online,
+                joint,
+                args.spread_steps,
+                cfg.batch_size,
+                lr,
+                args.seed + 1,
+                deterministic_fraction=cfg.deterministic_fraction,
+            )
         seconds = time.perf_counter() - start
 
         picked: dict = {}  # per condition: shares of each candidate, and (trust) the spread

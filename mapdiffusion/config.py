@@ -99,7 +99,7 @@ class MapDiffusionConfig:
         data = dict(data)
         trust = data.pop("trust", None)  # absent from checkpoints written before the trust head
         if trust is not None:  # written before these options: per-point λ, no geometry features
-            trust = {"smoothing_unit": "point", "geometry": False, **trust}
+            trust = {"smoothing_unit": "point", "geometry": False, "spread_inputs": "shared", **trust}
         return cls(
             trust=None if trust is None else TrustConfig(**trust),
             codec=codec_from_dict(data.pop("codec")),

@@ -26,6 +26,10 @@ CASES = {  # name: (core, classes, trust, neighbours, prediction, point_mask inp
 }
 
 
+CHOICE_SEED = 1
+"""Seeds the trust head's choice weights, so the verdict is mixed (some elements refined, some held)."""
+
+
 def _model(core, classes, trust, neighbours, prediction, *_, codec=None):
     torch.manual_seed(1)
     den = DenoiserConfig(
@@ -43,6 +47,7 @@ def _model(core, classes, trust, neighbours, prediction, *_, codec=None):
         for p in model.parameters():
             p.add_(0.03 * torch.randn_like(p))
         if trust:  # a per-element verdict: some elements are refined, others held
+            torch.manual_seed(CHOICE_SEED)  # the same verdict whatever else the head holds
             model.trust.choice.weight.normal_(0, 1.0)
     return model
 

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mapdiffusion import DenoiserConfig, MapDiffusion, MapDiffusionConfig, TrustConfig, cartesian
-from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_ONLINE, SMOOTHED_REFINED
+from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_ONLINE, SMOOTHED_REFINED, TrustHead
 from mapdiffusion.smoothing import length_lambda, whittaker_smooth
 
 
@@ -178,9 +178,13 @@ def test_smoothing_per_length_is_the_default_and_older_configs_keep_theirs():
     cfg = _model(smoothing=1.0).config
     assert MapDiffusionConfig.from_dict(cfg.to_dict()).trust.smoothing_unit == "length"
     legacy = cfg.to_dict()
+    del legacy["trust"]["spread_inputs"]  # written in session 13: per-metre λ, geometry, shared spread
+    mid = MapDiffusionConfig.from_dict(legacy).trust
+    assert (mid.smoothing_unit, mid.geometry, mid.spread_inputs) == ("length", True, "shared")
     del legacy["trust"]["smoothing_unit"], legacy["trust"]["geometry"]  # written before the options
     old = MapDiffusionConfig.from_dict(legacy)
     assert old.trust.smoothing_unit == "point" and old.trust.geometry is False
+    assert old.trust.spread_inputs == "shared" and cfg.trust.spread_inputs == "invariant"
     # so the head has the input width its saved weights were written with
     widths = {
         g: MapDiffusion(dataclasses.replace(old, trust=TrustConfig(hidden_dim=16, geometry=g)))
@@ -191,6 +195,54 @@ def test_smoothing_per_length_is_the_default_and_older_configs_keep_theirs():
     assert widths[True].trust.point[0].in_features == 4 * latent + 5
     with pytest.raises(ValueError, match=r"smoothing_unit must be one of \('length', 'point'\), got 'metre'"):
         TrustConfig(smoothing=1.0, smoothing_unit="metre")
+    with pytest.raises(
+        ValueError, match=r"spread_inputs must be one of \('invariant', 'shared'\), got 'raw'"
+    ):
+        TrustConfig(spread_inputs="raw")
+
+
+def _random_head(inputs: str) -> TrustHead:
+    torch.manual_seed(0)
+    head = TrustHead(TrustConfig(hidden_dim=16, smoothing=1.0, spread_inputs=inputs), 2, 3, 0.1, 3.0)
+    with torch.no_grad():
+        for p in head.parameters():
+            p.normal_(0, 0.3)
+    return head
+
+
+@settings(max_examples=25, deadline=None)
+@given(angle=st.floats(0.3, 6.0), mirror=st.booleans(), seed=st.integers(0, 10_000))
+def test_the_invariant_spread_does_not_turn_with_the_map(angle, mirror, seed):
+    """Turned about the ego (and mirrored), a map keeps its spread; the choice's features turn."""
+    z, correction = _map(seed=seed) / 30, _map(seed=seed + 1) / 300
+    element_mask = torch.tensor([[True, True, True, False], [True, True, False, False]])
+    point_mask = torch.ones(2, 4, 20, dtype=torch.bool)
+    point_mask[0, 1, 15:] = False
+    cls = torch.tensor([[0, 1, 2, 0], [2, 2, 1, 0]])
+    c, s = torch.cos(torch.tensor(angle)), torch.sin(torch.tensor(angle))
+    turn = torch.stack([torch.stack([c, -s]), torch.stack([s, c])])
+    if mirror:
+        turn = turn @ torch.diag(torch.tensor([1.0, -1.0]))
+    spreads = {}
+    for inputs in ("invariant", "shared"):
+        head = _random_head(inputs)
+        a = head(z, correction, element_mask, point_mask, cls)[1]
+        b = head(z @ turn.T, correction @ turn.T, element_mask, point_mask, cls)[1]
+        spreads[inputs] = (a, b)
+    torch.testing.assert_close(*spreads["invariant"], rtol=1e-4, atol=1e-5)
+    assert not torch.allclose(*spreads["shared"], rtol=1e-4, atol=1e-5)  # the test can tell them apart
+
+
+def test_the_invariant_spread_reads_the_element_geometry_and_its_class():
+    head = _random_head("invariant")
+    z = _map() / 30
+    em, pm = torch.ones(2, 4, dtype=torch.bool), torch.ones(2, 4, 20, dtype=torch.bool)
+    cls = torch.zeros(2, 4, dtype=torch.long)
+    base = head(z, 0 * z, em, pm, cls)[1]
+    for changed in (z * 1.5, z + 0.5):  # longer, farther
+        assert not torch.allclose(head(changed, 0 * z, em, pm, cls)[1], base)
+    assert not torch.allclose(head(z, 0 * z, em, pm, cls + 1)[1], base)
+    torch.testing.assert_close(head(z, 0.2 * z, em, pm, cls)[1], base)  # whatever the correction
 
 
 def test_checkpoint_round_trip_keeps_the_head(tmp_path):

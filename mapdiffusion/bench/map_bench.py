@@ -84,6 +84,8 @@ class BenchConfig:
     # share of training scenes given the deterministic-start state (MapDiffusion.loss); chosen on
     # validation L2 (training patches, fresh errors), never on the test split
     deterministic_fraction: float = 0.5
+    # the spread stage (mm.fit_spread) of the methods with a trust head, after their training
+    spread_steps: int = 600
     seed: int = 0
     methods: tuple[mm.LearnedMethod, ...] = METHODS
     # train on the WOMD training scenes too (their patches capped at max_womd_patches_per_scene);
@@ -96,6 +98,7 @@ class BenchConfig:
         return cls(
             train_steps=100,
             ablation_steps=100,
+            spread_steps=30,
             num_draws=1,
             max_test_patches_per_scene=6,
             max_train_patches_per_scene=40,
@@ -108,6 +111,16 @@ class BenchConfig:
     @classmethod
     def quality(cls) -> BenchConfig:
         return cls(train_steps=3600, ablation_steps=3600, num_draws=8, methods=QUALITY_METHODS)
+
+
+def _spread_stage(model, method, train, online, joint, cfg: BenchConfig, progress) -> None:
+    """Fit the spread of a method with a trust head to the trained model (``cfg.spread_steps``)."""
+    if method.trust and cfg.spread_steps:
+        lr = cfg.lr * mm.SPREAD_LR_FACTOR
+        steps, frac = cfg.spread_steps, cfg.deterministic_fraction
+        mm.fit_spread(
+            model, method, train, online, joint, steps, cfg.batch_size, lr, cfg.seed + 1, progress, frac
+        )
 
 
 def _progress():
@@ -279,6 +292,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
             progress,
             deterministic_fraction=cfg.deterministic_fraction,
         )
+        _spread_stage(model, method, train, online, joint, cfg, progress)
         models[method] = model
     # the ablation: the best core on a validation draw of the *training* patches, as a plain regressor
     val = simulate(
@@ -310,6 +324,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
     mm.train_model(
         model, ablation, train, online, joint, cfg.ablation_steps, cfg.batch_size, cfg.lr, cfg.seed, progress
     )
+    _spread_stage(model, ablation, train, online, joint, cfg, progress)
     models[ablation] = model
 
     rows = evaluate("test", test, models, baselines, t_trunc, cfg, seed=10_000)

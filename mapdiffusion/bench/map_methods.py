@@ -233,6 +233,58 @@ def train_model(
     return losses
 
 
+SPREAD_LR_FACTOR = 3.0
+"""The spread stage's peak learning rate, as a multiple of the training's (chosen on place-held-out validation)."""
+
+
+def fit_spread(
+    model: MapDiffusion,
+    method: LearnedMethod,
+    patches: PatchSet,
+    online: np.ndarray,
+    joint: np.ndarray,
+    steps: int,
+    batch_size: int = 16,
+    lr: float = 3e-3,
+    seed: int = 0,
+    progress: Callable | None = None,
+    deterministic_fraction: float = 0.5,
+) -> list[float]:
+    """The spread stage: train the trust head's spread alone, for ``steps`` more steps on the same
+    training maps, with the denoiser and the head's choice frozen, so the spread learns the error
+    of the maps the trained model returns (trained beside the denoiser, it chases maps that change
+    until the last step). The choices, and so the refined maps, do not move. On the place-held-out
+    validation (U-Net, 600 steps) 600 such steps at 3× the learning rate raised the spread's
+    Spearman correlation with the error from 0.28 to 0.33.
+
+    Raises:
+        ValueError: the model has no trust head, or ``steps < 3``.
+    """
+    if model.trust is None:
+        raise ValueError(f"fit_spread needs a model with a trust head; {method.name} has none")
+    _check_steps(steps)
+    flags = {name: p.requires_grad for name, p in model.named_parameters()}
+    try:
+        for name, p in model.named_parameters():
+            p.requires_grad_(name.startswith("trust.spread"))
+        return train_model(
+            model,
+            method,
+            patches,
+            online,
+            joint,
+            steps,
+            batch_size,
+            lr,
+            seed,
+            progress,
+            deterministic_fraction,
+        )
+    finally:
+        for name, p in model.named_parameters():
+            p.requires_grad_(flags[name])
+
+
 def _track_inputs(agents: torch.Tensor, agent_mask: torch.Tensor) -> dict:
     """The vehicles' histories as the ``context_polylines`` keyword inputs of a tracks method."""
     points, valid = agent_polylines(agents, agent_mask, vehicles_only=True)

@@ -42,6 +42,7 @@ CANDIDATES = ("online", "refined", "smoothed online", "smoothed refinement")
 """What the head chooses from, by index; the last two exist only with ``smoothing > 0``."""
 ONLINE, REFINED, SMOOTHED_ONLINE, SMOOTHED_REFINED = range(4)
 SMOOTHING_UNITS = ("length", "point")
+SPREAD_INPUTS = ("invariant", "shared")
 
 
 @dataclass(frozen=True)
@@ -64,12 +65,23 @@ class TrustConfig:
             truncated element's error with its length; a small head trained beside the denoiser
             does not work these out from the raw coordinates (checkpoints written before this
             option load without it).
+        spread_inputs: what the spread reads. ``"invariant"`` (the default): its own small network
+            on the element's geometry only, quantities that stay the same when the map is turned
+            about the ego or mirrored: each point's range and its element's mean range, the
+            element's length (and its log), the point's place along it, and the element's class.
+            It ranks which points of a map are likely wrong (far, long, at an end); it does not
+            read how rough the map looks or how large the proposed correction is, which in
+            training say how bad the whole map is and, on maps of one quality, only add noise to
+            the ranking (the place-held-out validation: Spearman 0.30 without them, 0.24 with).
+            ``"shared"``: the choice's point features, raw coordinates included (checkpoints
+            written before this option).
     """
 
     hidden_dim: int = 64
     smoothing: float = 0.0
     smoothing_unit: str = "length"
     geometry: bool = True
+    spread_inputs: str = "invariant"
 
     def __post_init__(self) -> None:
         if self.hidden_dim < 1:
@@ -78,6 +90,8 @@ class TrustConfig:
             raise ValueError(f"smoothing must be a finite number >= 0, got {self.smoothing!r}")
         if self.smoothing_unit not in SMOOTHING_UNITS:
             raise ValueError(f"smoothing_unit must be one of {SMOOTHING_UNITS}, got {self.smoothing_unit!r}")
+        if self.spread_inputs not in SPREAD_INPUTS:
+            raise ValueError(f"spread_inputs must be one of {SPREAD_INPUTS}, got {self.spread_inputs!r}")
 
     @property
     def num_candidates(self) -> int:
@@ -157,7 +171,12 @@ class TrustHead(nn.Module):
         self.class_emb = nn.Embedding(num_classes, 2 * h) if num_classes else None
         self.element = nn.Sequential(nn.Linear(4 * h, h), nn.GELU(), nn.Linear(h, h), nn.GELU())
         self.choice = nn.Linear(h, config.num_candidates)
-        self.spread = nn.Sequential(nn.Linear(2 * h, h), nn.GELU(), nn.Linear(h, 1))
+        if config.spread_inputs == "shared":
+            self.spread = nn.Sequential(nn.Linear(2 * h, h), nn.GELU(), nn.Linear(h, 1))
+        else:
+            self.spread_point = nn.Sequential(nn.Linear(6, h), nn.GELU(), nn.Linear(h, h), nn.GELU())
+            self.spread_class = nn.Embedding(num_classes, h) if num_classes else None
+            self.spread = nn.Sequential(nn.Linear(h, 1))
 
     def forward(
         self,
@@ -188,6 +207,21 @@ class TrustHead(nn.Module):
         scene = masked_mean(e, element_mask, dim=1)
         e = self.element(torch.cat([e, scene[:, None].expand_as(e)], dim=-1))
         logits = self.choice(e)
-        log_spread = self.spread(torch.cat([h, e[:, :, None].expand(b, n, p, -1)], dim=-1))
+        if self.config.spread_inputs == "shared":
+            log_spread = self.spread(torch.cat([h, e[:, :, None].expand(b, n, p, -1)], dim=-1))
+        else:
+            log_spread = self._invariant_spread(z, pm, along, length, element_class)
         log_spread = rearrange(log_spread, "b n p 1 -> b n p") + self.log_spread_offset
         return logits.masked_fill(~element_mask[..., None], 0.0), log_spread.masked_fill(~pm, 0.0)
+
+    def _invariant_spread(self, z, pm, along, length, element_class) -> torch.Tensor:
+        """``(B, N, P, 1)`` log spread from the element's geometry alone (``spread_inputs``)."""
+        b, n, p, _ = z.shape
+        point_range = z[..., : self.num_linear].norm(dim=-1, keepdim=True)
+        element_range = masked_mean(point_range, pm, dim=2)[:, :, None].expand(b, n, p, 1)
+        parts = [point_range, element_range, length, torch.log1p(length), along, (along - 0.5).abs()]
+        g = self.spread_point(torch.cat(parts, dim=-1).masked_fill(~pm[..., None], 0.0))
+        if self.spread_class is not None and element_class is not None:
+            cls = element_class.clamp(0, self.spread_class.num_embeddings - 1)
+            g = g + self.spread_class(cls)[:, :, None]
+        return self.spread(g)

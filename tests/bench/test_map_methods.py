@@ -134,6 +134,36 @@ def test_a_trust_method_trains_and_reports_its_spread_and_choices():
     np.testing.assert_array_equal(out[joint][unchanged], online[joint][unchanged])
 
 
+def test_the_spread_stage_moves_the_spread_toward_the_error_and_nothing_else():
+    patches = _patches_with_agents()
+    method = mm.LearnedMethod("t", "unet1d", trust=True)
+    model = mm.build_model(method, 5, 16, 1, smoothing=3.0)
+    online, joint = patches.gt + 0.3, patches.mask
+    mm.train_model(model, method, patches, online, joint, steps=5, batch_size=2)
+    frozen = {k: v.clone() for k, v in model.state_dict().items() if not k.startswith("trust.spread")}
+    flags = {k: p.requires_grad for k, p in model.named_parameters()}
+
+    def refined():
+        return mm.refine_set(
+            model, method, patches, online, joint, patches.classes, "deterministic", 1, with_spread=True
+        )
+
+    before, spread_before = refined()
+    mm.fit_spread(model, method, patches, online, joint, steps=60, batch_size=3, lr=1e-2)
+    after, spread_after = refined()
+    np.testing.assert_array_equal(after, before)  # the choices and the refinement do not move
+    for k, v in model.state_dict().items():
+        if k in frozen:
+            assert torch.equal(v, frozen[k]), k
+    assert {k: p.requires_grad for k, p in model.named_parameters()} == flags
+    rms = np.sqrt((np.linalg.norm(after - patches.gt, axis=-1)[joint] ** 2).mean())
+    gap = lambda spread: abs(math.log(np.sqrt((spread[joint] ** 2).mean()) / rms))  # noqa: E731
+    assert gap(spread_after) < 0.5 * gap(spread_before)
+    with pytest.raises(ValueError, match="fit_spread needs a model with a trust head; p has none"):
+        plain = mm.LearnedMethod("p", "unet1d")
+        mm.fit_spread(mm.build_model(plain, 5, 16, 1), plain, patches, online, joint, steps=5)
+
+
 def test_evaluate_reports_the_movement_of_a_correct_map_and_spread_coverage():
     patches = _patches_with_agents()
     plain, trust = mm.LearnedMethod("u", "unet1d"), mm.LearnedMethod("t", "unet1d", trust=True)
