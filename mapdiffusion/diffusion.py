@@ -378,15 +378,14 @@ class MapDiffusion(nn.Module):
         return candidates.gather(2, index)[:, :, 0]
 
     def _trust_loss(self, x, z_online, z_target, target_x, masks, x0=None) -> torch.Tensor:
-        """Choice: expected regret (summed point and segment distances) over the candidates.
-        Spread: Gaussian NLL of the returned map's error. ``x0``: the deterministic start's
-        ``x̂_0`` when the caller has it (detached), else it is computed here without a graph."""
+        """Choice: expected regret (point and segment distances) over the candidates; spreads: Gaussian
+        NLL of the returned map's error. ``x0``: the start's detached ``x̂_0`` if the caller has it."""
         element_mask, point_mask = masks[0], masks[1]
         with torch.no_grad():
             if x0 is None:
                 x0 = self._x0_at_start(z_online, masks)
             cands = self._candidates(z_online, x0, point_mask)
-        logits, log_spread = self.trust(z_online, x0 - z_online, element_mask, point_mask, masks[4])
+        logits, *spreads = self.trust(z_online, x0 - z_online, *masks[:2], masks[4], aux=True)
         pm = (point_mask & element_mask[..., None]).to(x.dtype)
         # per-point distance (not squared: a few far-off elements must not outvote many near ones)
         # plus the distance between consecutive-point segments (tangents, so headings count too)
@@ -404,8 +403,9 @@ class MapDiffusion(nn.Module):
             choice = logits.detach().argmax(-1)
             returned = self.codec.apply_refinement(x, z_online, self._pick(cands, choice))
             e2 = ((returned - target_x)[..., lin] ** 2).sum(-1)
-            nll = log_spread + 0.5 * e2 * torch.exp(-2 * log_spread)
-            loss = loss + (nll * pm).sum() / pm.sum().clamp(min=1)
+            for log_spread in spreads:  # the returned spread, and the auxiliary one (see TrustHead)
+                nll = log_spread + 0.5 * e2 * torch.exp(-2 * log_spread)
+                loss = loss + (nll * pm).sum() / pm.sum().clamp(min=1)
         return loss
 
     # ------------------------------------------------------------------ inference

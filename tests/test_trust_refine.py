@@ -154,7 +154,8 @@ def test_the_spread_is_pushed_toward_the_error():
         model.zero_grad()
         loss = model.loss(online, online + offset, noise=False)
         loss.backward()
-        assert sign * float(model.trust.spread[-1].bias.grad) > 0
+        for layer in (model.trust.spread_out, model.trust.spread[-1]):  # returned, and auxiliary
+            assert sign * float(layer.bias.grad) > 0
 
 
 def test_tangent_term_sees_shape_not_a_rigid_offset():

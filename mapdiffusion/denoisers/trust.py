@@ -73,8 +73,11 @@ class TrustConfig:
             read how rough the map looks or how large the proposed correction is, which in
             training say how bad the whole map is and, on maps of one quality, only add noise to
             the ranking (the place-held-out validation: Spearman 0.30 without them, 0.24 with).
-            ``"shared"``: the choice's point features, raw coordinates included (checkpoints
-            written before this option).
+            The choice's features still learn to predict each point's error, as an auxiliary
+            task that is trained and not returned: without it the choice of ``bench-map
+            --quality`` never picked the refinement (validation L2 1.405 against 1.262 m).
+            ``"shared"``: the spread is that auxiliary one, read from the choice's point features,
+            raw coordinates included (checkpoints written before this option).
     """
 
     hidden_dim: int = 64
@@ -171,12 +174,13 @@ class TrustHead(nn.Module):
         self.class_emb = nn.Embedding(num_classes, 2 * h) if num_classes else None
         self.element = nn.Sequential(nn.Linear(4 * h, h), nn.GELU(), nn.Linear(h, h), nn.GELU())
         self.choice = nn.Linear(h, config.num_candidates)
-        if config.spread_inputs == "shared":
-            self.spread = nn.Sequential(nn.Linear(2 * h, h), nn.GELU(), nn.Linear(h, 1))
-        else:
+        # from the choice's features: the spread of "shared"; with "invariant" an auxiliary task,
+        # trained and never returned, that teaches those features how wrong each point is
+        self.spread = nn.Sequential(nn.Linear(2 * h, h), nn.GELU(), nn.Linear(h, 1))
+        if config.spread_inputs == "invariant":
             self.spread_point = nn.Sequential(nn.Linear(6, h), nn.GELU(), nn.Linear(h, h), nn.GELU())
             self.spread_class = nn.Embedding(num_classes, h) if num_classes else None
-            self.spread = nn.Sequential(nn.Linear(h, 1))
+            self.spread_out = nn.Linear(h, 1)
 
     def forward(
         self,
@@ -185,7 +189,10 @@ class TrustHead(nn.Module):
         element_mask: torch.Tensor,
         point_mask: torch.Tensor,
         element_class: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        aux: bool = False,
+    ) -> tuple[torch.Tensor, ...]:
+        """``(logits, log_spread)``, and with ``aux`` (training) the auxiliary log spread of
+        ``spread_inputs="invariant"`` after them (nothing more with ``"shared"``)."""
         b, n, p, _ = z.shape
         pm = point_mask & element_mask[..., None]
         s = self.feature_scale
@@ -207,12 +214,15 @@ class TrustHead(nn.Module):
         scene = masked_mean(e, element_mask, dim=1)
         e = self.element(torch.cat([e, scene[:, None].expand_as(e)], dim=-1))
         logits = self.choice(e)
-        if self.config.spread_inputs == "shared":
-            log_spread = self.spread(torch.cat([h, e[:, :, None].expand(b, n, p, -1)], dim=-1))
-        else:
-            log_spread = self._invariant_spread(z, pm, along, length, element_class)
-        log_spread = rearrange(log_spread, "b n p 1 -> b n p") + self.log_spread_offset
-        return logits.masked_fill(~element_mask[..., None], 0.0), log_spread.masked_fill(~pm, 0.0)
+        spreads = []
+        if self.config.spread_inputs == "invariant":
+            spreads.append(self._invariant_spread(z, pm, along, length, element_class))
+        if aux or not spreads:
+            spreads.append(self.spread(torch.cat([h, e[:, :, None].expand(b, n, p, -1)], dim=-1)))
+        spreads = [
+            (rearrange(s, "b n p 1 -> b n p") + self.log_spread_offset).masked_fill(~pm, 0.0) for s in spreads
+        ]
+        return logits.masked_fill(~element_mask[..., None], 0.0), *spreads
 
     def _invariant_spread(self, z, pm, along, length, element_class) -> torch.Tensor:
         """``(B, N, P, 1)`` log spread from the element's geometry alone (``spread_inputs``)."""
@@ -224,4 +234,4 @@ class TrustHead(nn.Module):
         if self.spread_class is not None and element_class is not None:
             cls = element_class.clamp(0, self.spread_class.num_embeddings - 1)
             g = g + self.spread_class(cls)[:, :, None]
-        return self.spread(g)
+        return self.spread_out(g)

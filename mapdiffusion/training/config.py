@@ -79,6 +79,7 @@ class ScheduleSpec:
     val_every: int = 200
     checkpoint_every: int = 200
     seed: int = 0
+    spread_steps: int = 600
 
 
 @dataclass(frozen=True)
@@ -182,6 +183,7 @@ class TrainConfig:
         )
         for name in ("val_every", "checkpoint_every"):
             need(getattr(s, name) >= 1, f"schedule.{name}", ">= 1", getattr(s, name))
+        need(s.spread_steps == 0 or s.spread_steps >= 3, "schedule.spread_steps", "0 or >= 3", s.spread_steps)
 
 
 SECTIONS = {"model": ModelSpec, "data": DataSpec, "schedule": ScheduleSpec}
@@ -218,6 +220,7 @@ FIELD_DOCS = {
     "schedule.val_every": "steps between validation metrics",
     "schedule.checkpoint_every": "steps between checkpoints (also written on SIGTERM / SIGINT and at the end)",
     "schedule.seed": "seed of the data order, the noise and the augmentation",
+    "schedule.spread_steps": "steps of the spread stage after the training (trust head): its spread alone, at 3x lr, the rest frozen (0: none)",
 }
 
 

@@ -12,6 +12,11 @@
   equals one process on the whole global batch. With ``"mean"`` each rank averages over its own
   points, as data-parallel training of a per-point mean always does.
 
+* **Spread stage.** A model with a trust head trains ``schedule.spread_steps`` more steps at the
+  end: the head's spread alone, at 3× the learning rate, with everything else frozen (as
+  :func:`~mapdiffusion.bench.map_methods.fit_spread` does in ``bench-map``). Its optimiser and
+  schedule are saved with the state, so a run stopped inside it resumes bit for bit too.
+
 The data order is a pure function of ``(seed, epoch)``, so the data position is the step count.
 """
 
@@ -236,13 +241,25 @@ def train_refiner(
     from mapdiffusion.bench.map_methods import one_cycle
 
     sched = one_cycle(opt, sched_cfg.lr, sched_cfg.steps)
+    # the spread stage (bench.map_methods.fit_spread): the spread alone, the rest frozen, at the end
+    spread_steps = sched_cfg.spread_steps if model.trust is not None else 0
+    total = sched_cfg.steps + spread_steps
+    spread_params = [p for name, p in model.named_parameters() if name.startswith("trust.spread")]
+    spread_opt = spread_sched = None
+    if spread_steps:
+        from mapdiffusion.bench.map_methods import SPREAD_LR_FACTOR
+
+        lr = sched_cfg.lr * SPREAD_LR_FACTOR
+        spread_opt = torch.optim.AdamW(spread_params, lr=lr, weight_decay=sched_cfg.weight_decay)
+        spread_sched = one_cycle(spread_opt, lr, spread_steps)
     gen = torch.Generator().manual_seed(sched_cfg.seed)
     spe = _steps_per_epoch(len(train), dist, sched_cfg.batch_size)
     position = {"num_train": len(train), "world": dist.world, "batch_size": sched_cfg.batch_size}
     step = 0
     if resume:
         state = torch.load(state_path, map_location="cpu", weights_only=False)
-        if state["config"] != config.to_dict():
+        # filled in with today's defaults, so a state written before a field was added still resumes
+        if TrainConfig.from_dict(state["config"], str(state_path)).to_dict() != config.to_dict():
             raise ValueError(f"{state_path} was written by another config; resume with the config it holds")
         if state["position"]["data"] != position:
             raise ValueError(
@@ -251,9 +268,12 @@ def train_refiner(
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
+        if spread_opt is not None and "spread_optimizer" in state:  # absent: written before the stage
+            spread_opt.load_state_dict(state["spread_optimizer"])
+            spread_sched.load_state_dict(state["spread_scheduler"])
         _set_rng_state(state["rng"], gen)
         step = state["position"]["step"]
-        log.info("resumed %s at step %d of %d", out, step, sched_cfg.steps)
+        log.info("resumed %s at step %d of %d", out, step, total)
 
     def save_state() -> None:
         if dist.main:
@@ -262,6 +282,14 @@ def train_refiner(
                     "model": model.state_dict(),
                     "optimizer": opt.state_dict(),
                     "scheduler": sched.state_dict(),
+                    **(
+                        {}
+                        if spread_opt is None
+                        else {
+                            "spread_optimizer": spread_opt.state_dict(),
+                            "spread_scheduler": spread_sched.state_dict(),
+                        }
+                    ),
                     "rng": _rng_state(gen),
                     "position": {"step": step, "epoch": step // spe, "batch": step % spe, "data": position},
                     "config": config.to_dict(),
@@ -271,11 +299,15 @@ def train_refiner(
         dist.barrier()
 
     t_lat = model.codec.latent_dim
-    bar = _progress(sched_cfg.steps, step, progress and dist.main)
+    bar = _progress(total, step, progress and dist.main)
     started, metrics = time.perf_counter(), None
     with _Signals() as signals:
         per_rank, epoch = None, -1
-        while step < sched_cfg.steps:
+        while step < total:
+            stage = step >= sched_cfg.steps  # the spread stage
+            if stage:
+                for name, p in model.named_parameters():
+                    p.requires_grad_(name.startswith("trust.spread"))
             if step // spe != epoch:
                 epoch = step // spe
                 per_rank = _rank_batches(len(train), dist, sched_cfg.seed, epoch, sched_cfg.batch_size)
@@ -305,19 +337,19 @@ def train_refiner(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), sched_cfg.grad_clip)
-            opt.step()
-            sched.step()
+            (spread_opt if stage else opt).step()
+            (spread_sched if stage else sched).step()
             step += 1
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
-            if dist.main and val is not None and (step % sched_cfg.val_every == 0 or step == sched_cfg.steps):
+            if dist.main and val is not None and (step % sched_cfg.val_every == 0 or step == total):
                 metrics = {"step": step, "loss": float(loss.detach()), **validation_metric(model, val)}
                 with open(out / METRICS_FILE, "a", encoding="utf-8") as f:
                     f.write(json.dumps(metrics) + "\n")
                 log.info("step %d: %s", step, metrics)
             stop = _agree(signals.received, dist)
-            if stop is not None or step % sched_cfg.checkpoint_every == 0 or step == sched_cfg.steps:
+            if stop is not None or step % sched_cfg.checkpoint_every == 0 or step == total:
                 save_state()
             if stop is not None:
                 log.warning("stopped by signal %d at step %d; carry on with --resume", stop, step)

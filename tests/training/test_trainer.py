@@ -34,7 +34,7 @@ def _config(tmp_path: Path, model: dict, schedule: dict, samples: int = 8, val: 
         "model": {**TINY, **model},
         "data": {"online": str(on), "ground_truth": str(gt), "val_fraction": val},
     }
-    cfg["schedule"] = schedule
+    cfg["schedule"] = {"spread_steps": 4, **schedule}  # a short spread stage (a trust head's)
     path = tmp_path / "cfg.json"
     path.write_text(json.dumps(cfg))
     return path
@@ -95,6 +95,65 @@ def test_a_run_refuses_to_overwrite_and_resume_checks_its_config(tmp_path):
         train_refiner(other, tmp_path / "run", resume=True, progress=False)
     with pytest.raises(FileNotFoundError, match="no state.pt"):
         train_refiner(cfg, tmp_path / "fresh", resume=True, progress=False)
+
+
+class _StopAt:
+    """Stands in for the loop's signal flag: SIGTERM once ``step`` steps are done."""
+
+    def __init__(self, step: int) -> None:
+        self.left = step
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+    @property
+    def received(self):
+        self.left -= 1
+        return signal.SIGTERM if self.left == 0 else None
+
+
+@pytest.mark.parametrize("stop_at", [3, 6])  # in the training, in the spread stage
+def test_the_spread_stage_trains_the_spread_alone_and_resumes_bit_for_bit(tmp_path, monkeypatch, stop_at):
+    from mapdiffusion.training import trainer
+
+    sched = {"steps": 4, "spread_steps": 4, "batch_size": 2, "val_every": 100, "checkpoint_every": 100}
+    cfg = load_train_config(_config(tmp_path, {"trust": True}, sched))
+    short = load_train_config(tmp_path / "cfg.json", ["schedule.spread_steps=0"])
+    assert train_refiner(cfg, tmp_path / "whole", progress=False).steps_done == 8
+    assert train_refiner(short, tmp_path / "short", progress=False).steps_done == 4
+    whole, before = _weights(tmp_path / "whole"), _weights(tmp_path / "short")
+    moved = {k for k in whole if not torch.equal(whole[k], before[k])}
+    assert moved and all(k.startswith("trust.spread") for k in moved), moved
+    monkeypatch.setattr(trainer, "_Signals", lambda: _StopAt(stop_at))
+    cut = train_refiner(cfg, tmp_path / "cut", progress=False)
+    assert cut.stopped_by == signal.SIGTERM and cut.steps_done == stop_at
+    monkeypatch.undo()
+    assert train_refiner(cfg, tmp_path / "cut", resume=True, progress=False).steps_done == 8
+    resumed = _weights(tmp_path / "cut")
+    for k in whole:
+        assert torch.equal(whole[k], resumed[k]), k
+
+
+def test_a_state_written_before_the_spread_stage_resumes_and_then_runs_it(tmp_path, monkeypatch):
+    from mapdiffusion.training import trainer
+
+    sched = {"steps": 4, "batch_size": 2, "val_every": 100, "checkpoint_every": 100}
+    path = _config(tmp_path, {"trust": True}, sched)
+    raw = json.loads(path.read_text())
+    del raw["schedule"]["spread_steps"]  # the config file of such a run: the field's default applies
+    path.write_text(json.dumps(raw))
+    cfg = load_train_config(path)
+    monkeypatch.setattr(trainer, "_Signals", lambda: _StopAt(2))
+    train_refiner(cfg, tmp_path / "old", progress=False)
+    monkeypatch.undo()
+    state = torch.load(tmp_path / "old" / "state.pt", weights_only=False)
+    del state["config"]["schedule"]["spread_steps"], state["spread_optimizer"], state["spread_scheduler"]
+    torch.save(state, tmp_path / "old" / "state.pt")
+    done = train_refiner(cfg, tmp_path / "old", resume=True, progress=False)
+    assert done.steps_done == 4 + cfg.schedule.spread_steps and done.refiner.exists()
 
 
 def _free_port() -> int:
