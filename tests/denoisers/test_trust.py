@@ -51,18 +51,19 @@ def test_batch_independence_and_gradients():
     logit, log_spread = head(z, corr, em, pm, cls)
     one = head(z[:1], corr[:1], em[:1], pm[:1], cls[:1])
     assert torch.allclose(logit[:1], one[0], atol=1e-6) and torch.allclose(log_spread[:1], one[1], atol=1e-6)
-    (logit.sum() + log_spread.sum()).backward()
+    _, _, aux = head(z, corr, em, pm, cls, aux=True)  # the auxiliary spread (training only)
+    (logit.sum() + log_spread.sum() + aux.sum()).backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters())
 
 
 def test_the_spread_starts_near_its_scale():
     head = _head()
     with torch.no_grad():
-        for p in head.spread[-1].parameters():
+        for p in [*head.spread_out.parameters(), *head.spread[-1].parameters()]:
             p.zero_()
     z, corr, em, pm, cls = _inputs()
-    _, log_spread = head(z, corr, em, pm, cls)
-    assert torch.allclose(log_spread[pm & em[..., None]].exp(), torch.tensor(1.2))
+    for log_spread in head(z, corr, em, pm, cls, aux=True)[1:]:  # returned, and auxiliary
+        assert torch.allclose(log_spread[pm & em[..., None]].exp(), torch.tensor(1.2))
 
 
 def test_second_difference_reads_roughness_and_skips_padding():

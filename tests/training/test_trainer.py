@@ -77,7 +77,8 @@ def test_sigterm_then_resume_equals_the_uninterrupted_run(tmp_path):
     for k in whole:
         assert torch.equal(whole[k], cut[k]), k
     rows = [json.loads(line) for line in metrics.read_text().splitlines()]
-    assert [r["step"] for r in rows] == list(range(10, steps + 1, 10))  # no step validated twice
+    total = steps + 4  # and the spread stage (_config's schedule)
+    assert [r["step"] for r in rows] == [*range(10, total, 10), total]  # no step validated twice
     assert rows == [
         json.loads(line) for line in (tmp_path / "whole" / "metrics.jsonl").read_text().splitlines()
     ]
