@@ -237,6 +237,15 @@ SPREAD_LR_FACTOR = 3.0
 """The spread stage's peak learning rate, as a multiple of the training's (chosen on place-held-out validation)."""
 
 
+def spread_only(model: MapDiffusion) -> dict[str, bool]:
+    """Let only the trust head's spread train (the spread stage); returns every weight's previous
+    ``requires_grad``, by name."""
+    flags = {name: p.requires_grad for name, p in model.named_parameters()}
+    for name, p in model.named_parameters():
+        p.requires_grad_(name.startswith("trust.spread"))
+    return flags
+
+
 def fit_spread(
     model: MapDiffusion,
     method: LearnedMethod,
@@ -263,10 +272,8 @@ def fit_spread(
     if model.trust is None:
         raise ValueError(f"fit_spread needs a model with a trust head; {method.name} has none")
     _check_steps(steps)
-    flags = {name: p.requires_grad for name, p in model.named_parameters()}
+    flags = spread_only(model)
     try:
-        for name, p in model.named_parameters():
-            p.requires_grad_(name.startswith("trust.spread"))
         return train_model(
             model,
             method,

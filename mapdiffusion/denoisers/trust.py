@@ -220,7 +220,7 @@ class TrustHead(nn.Module):
         if aux or not spreads:
             spreads.append(self.spread(torch.cat([h, e[:, :, None].expand(b, n, p, -1)], dim=-1)))
         spreads = [
-            (rearrange(s, "b n p 1 -> b n p") + self.log_spread_offset).masked_fill(~pm, 0.0) for s in spreads
+            (rearrange(x, "b n p 1 -> b n p") + self.log_spread_offset).masked_fill(~pm, 0.0) for x in spreads
         ]
         return logits.masked_fill(~element_mask[..., None], 0.0), *spreads
 

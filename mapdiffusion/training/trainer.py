@@ -238,17 +238,15 @@ def train_refiner(
 
         loss_module = DistributedDataParallel(loss_module, find_unused_parameters=True)
     opt = torch.optim.AdamW(model.parameters(), lr=sched_cfg.lr, weight_decay=sched_cfg.weight_decay)
-    from mapdiffusion.bench.map_methods import one_cycle
+    from mapdiffusion.bench.map_methods import SPREAD_LR_FACTOR, one_cycle, spread_only
 
     sched = one_cycle(opt, sched_cfg.lr, sched_cfg.steps)
     # the spread stage (bench.map_methods.fit_spread): the spread alone, the rest frozen, at the end
     spread_steps = sched_cfg.spread_steps if model.trust is not None else 0
     total = sched_cfg.steps + spread_steps
-    spread_params = [p for name, p in model.named_parameters() if name.startswith("trust.spread")]
     spread_opt = spread_sched = None
     if spread_steps:
-        from mapdiffusion.bench.map_methods import SPREAD_LR_FACTOR
-
+        spread_params = [p for name, p in model.named_parameters() if name.startswith("trust.spread")]
         lr = sched_cfg.lr * SPREAD_LR_FACTOR
         spread_opt = torch.optim.AdamW(spread_params, lr=lr, weight_decay=sched_cfg.weight_decay)
         spread_sched = one_cycle(spread_opt, lr, spread_steps)
@@ -302,12 +300,12 @@ def train_refiner(
     bar = _progress(total, step, progress and dist.main)
     started, metrics = time.perf_counter(), None
     with _Signals() as signals:
-        per_rank, epoch = None, -1
+        per_rank, epoch, frozen = None, -1, False
         while step < total:
             stage = step >= sched_cfg.steps  # the spread stage
-            if stage:
-                for name, p in model.named_parameters():
-                    p.requires_grad_(name.startswith("trust.spread"))
+            if stage and not frozen:  # entered it, or resumed inside it
+                spread_only(model)
+                frozen = True
             if step // spe != epoch:
                 epoch = step // spe
                 per_rank = _rank_batches(len(train), dist, sched_cfg.seed, epoch, sched_cfg.batch_size)
