@@ -359,7 +359,9 @@ class QCNetMapDiffusion(nn.Module):
     def __exit__(self, *exc: object) -> None:
         self.remove()
 
-    def diffusion_loss(self, data: HeteroData, generator: torch.Generator | None = None) -> torch.Tensor:
+    def diffusion_loss(
+        self, data: HeteroData, generator: torch.Generator | None = None, tangent_weight: float = 0.0
+    ) -> torch.Tensor:
         """The summed diffusion loss (:meth:`MapDiffusion.loss`) of the active stages.
 
         Each stage noises its online rows, computed from ``data`` as given, and regresses the
@@ -370,6 +372,9 @@ class QCNetMapDiffusion(nn.Module):
         Args:
             data: the online map graph carrying the ground-truth fields.
             generator: random source of the steps and noise.
+            tangent_weight: :meth:`MapDiffusion.loss`'s tangent term, on the segments between
+                consecutive points of a row (pt2pl and cart; pl2pl's rows are single vectors,
+                so it adds nothing there).
 
         Returns:
             A scalar tensor; 0, with a gradient path to every refiner parameter, when no stage
@@ -392,13 +397,20 @@ class QCNetMapDiffusion(nn.Module):
             if valid is not None:  # rows of online elements no ground truth matched are not trained
                 point_mask = point_mask & layout.gather(valid[:, None].to(online.dtype))[..., 0].bool()
             total = total + self.diffusion[stage].loss(
-                online, target, layout.element_mask, point_mask, generator=generator
+                online,
+                target,
+                layout.element_mask,
+                point_mask,
+                generator=generator,
+                tangent_weight=tangent_weight,
             )
         return total
 
-    def forward(self, data: HeteroData, generator: torch.Generator | None = None) -> torch.Tensor:
+    def forward(
+        self, data: HeteroData, generator: torch.Generator | None = None, tangent_weight: float = 0.0
+    ) -> torch.Tensor:
         """Same as :meth:`diffusion_loss`."""
-        return self.diffusion_loss(data, generator)
+        return self.diffusion_loss(data, generator, tangent_weight)
 
     def stage_rows(self, data: HeteroData, stage: str) -> StageRows:
         """One stage's online rows, their refinement and (when stored) their ground truth.

@@ -402,11 +402,14 @@ def run_cost(args, maps: list[tuple[str, HeteroData]]) -> dict:
 _OLD = OLD_DEFAULTS["cart"]
 _NEW = DEFAULT_DENOISERS["cart"]
 MAP_REFINERS = {
-    "old": (_OLD["core"], _OLD["hidden_dim"], _OLD["depth"]),
-    "new": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"]),
+    "old": (_OLD["core"], _OLD["hidden_dim"], _OLD["depth"], 0.0),
+    "new": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"], 0.0),
+    "new+tangent": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"], 1.0),
 }
 """The map benchmark's refiner (``mapdiffusion.bench.map_bench``: Cartesian codec, 4 heads) as the
-cart stage's old and new default denoiser: (core, hidden, depth)."""
+cart stage's old and new default denoiser, and the new one trained with the tangent term of
+``MapDiffusion.loss`` (``QCNetMapDiffusion.diffusion_loss(tangent_weight=1)``): (core, hidden,
+depth, tangent_weight). ``--map-refiners`` picks some."""
 
 PREDICT_COLUMNS = ("minADE", "minFDE", "MR")
 
@@ -427,56 +430,111 @@ def _map_rows(result: dict, name: str) -> list[dict]:
     return out
 
 
-def run_map_quality(root: Path, out: Path, quick: bool = False) -> dict:
-    """bench-map's default run (``quick``: its quick run), once with each default as its one
-    learned method."""
+def _finished(folder: Path, cfg) -> dict | None:
+    """The results of an earlier bench-map run in ``folder`` made with exactly ``cfg`` (the
+    benchmark is deterministic given its config), or None."""
+    from dataclasses import asdict
+
+    from mapdiffusion.bench.map_methods import LearnedMethod
+
+    path = folder / "results.json"
+    if not path.is_file():
+        return None
+    result = json.loads(path.read_text())
+    stored = dict(result.get("config", {}))
+    defaults = asdict(LearnedMethod("", ""))  # fields added since the run was written
+    stored["methods"] = [{**defaults, **m} for m in stored.get("methods", [])]
+    return result if stored == json.loads(json.dumps(asdict(cfg))) else None
+
+
+def run_map_quality(
+    root: Path,
+    out: Path,
+    seeds: tuple[int, ...] = (0,),
+    quick: bool = False,
+    names: tuple[str, ...] | None = None,
+) -> dict:
+    """bench-map's default run (``quick``: its quick run), once with each default of ``names``
+    (:data:`MAP_REFINERS`, all by default) as its one learned method, for every seed
+    (``BenchConfig.seed``: the patches' draws, the training and the scoring noise). A run whose
+    folder already holds its results (same config) is read, not run again."""
     from dataclasses import replace
 
     from mapdiffusion.bench import map_bench as mb
     from mapdiffusion.bench.map_methods import LearnedMethod
 
-    results = {}
-    for name, (core, hidden, depth) in MAP_REFINERS.items():
-        base = mb.BenchConfig.quick() if quick else mb.BenchConfig()
-        cfg = replace(base, methods=(LearnedMethod(core, core),), hidden_dim=hidden, depth=depth)
-        started = time.perf_counter()
-        result = mb.run(root, out / "map", cfg=cfg)
-        results[name] = {
-            "rows": _map_rows(result, core),
-            "method": core,
-            "seconds": time.perf_counter() - started,
-        }
-        print(
-            f"  bench-map, {name} ({core}, hidden {hidden}, depth {depth}): {results[name]['seconds']:.0f} s",
-            flush=True,
-        )
+    names = tuple(dict.fromkeys(("old", *(names or MAP_REFINERS))))  # the table compares with old
+    results = {name: {"method": MAP_REFINERS[name][0], "runs": {}, "seconds": 0.0} for name in names}
+    for seed in seeds:  # seeds outermost: a run stopped early still holds paired seeds
+        for name in names:
+            core, hidden, depth, tangent = MAP_REFINERS[name]
+            method = LearnedMethod(core, core, tangent_weight=tangent)
+            base = mb.BenchConfig.quick() if quick else mb.BenchConfig()
+            cfg = replace(base, methods=(method,), hidden_dim=hidden, depth=depth, seed=seed)
+            folder = out / "map" / f"{name}_seed{seed}"
+            result = _finished(folder, cfg)
+            started = time.perf_counter()
+            reused = result is not None
+            if not reused:
+                result = mb.run(root, folder, cfg=cfg)
+            seconds = time.perf_counter() - started
+            results[name]["runs"][seed] = _map_rows(result, core)
+            results[name]["seconds"] += seconds
+            print(
+                f"  bench-map, {name} ({core}, hidden {hidden}, depth {depth}, tangent {tangent:g}), seed {seed}: "
+                + ("read from its folder" if reused else f"{seconds:.0f} s"),
+                flush=True,
+            )
+        (out / "map" / "quality.json").write_text(json.dumps(results, indent=2, default=str))
     return results
 
 
+def _over_seeds(runs: dict, key: tuple, field: str) -> tuple[float, float] | None:
+    """Mean and population std of ``field`` over the seeds' rows keyed (method, severity, component)."""
+    values = []
+    for rows in runs.values():
+        hit = [r[field] for r in rows if (r["method"], r["severity"], r["component"]) == key and field in r]
+        values += hit
+    if not values:
+        return None
+    return statistics.fmean(values), statistics.pstdev(values)
+
+
 def map_quality_table(results: dict) -> str:
+    """Every default against the old one on every test condition, mean ± std over seeds, and
+    the difference in units of the two seed spreads combined (``Δ/σ``: how far apart they are
+    against run-to-run noise)."""
+    others = [name for name in results if name != "old"]
     lines = [
-        "bench-map test split, default setting (deterministic start, 1 step); moved: severity 0, m per point",
-        "| condition | online L2 | old L2 | new L2 | online Chamfer | old Chamfer | new Chamfer | old heading° | new heading° | old moved | new moved |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "bench-map test split, default setting (deterministic start, 1 step), mean ± std over seeds "
+        f"{sorted(results['old']['runs'])}; moved: severity 0, m per point; "
+        "Δ/σ: (x − old) / sqrt(σ_old² + σ_x²)",
+        "| condition | metric | online | old | " + " | ".join(f"{n} | Δ/σ" for n in others) + " |",
+        "|---|---|---:|---:|" + "---:|---:|" * len(others),
     ]
-    keyed = {
-        name: {(r["method"], r["severity"], r["component"]): r for r in res["rows"]}
-        for name, res in results.items()
-    }
-    conditions = sorted({(r["severity"], r["component"]) for r in results["old"]["rows"]})
+    conditions = sorted(
+        {(r["severity"], r["component"]) for rows in results["old"]["runs"].values() for r in rows}
+    )
+    fmt = lambda v: "" if v is None else f"{v[0]:.3f} ± {v[1]:.3f}"  # noqa: E731
+
+    def z(x, old):
+        spread = (old[1] ** 2 + x[1] ** 2) ** 0.5
+        return f"{(x[0] - old[0]) / spread:+.1f}" if spread > 0 else ""
+
     for twin in ("", ":regression"):
         for severity, component in conditions:
-            on = keyed["old"][("identity", severity, component)]
-            old = keyed["old"].get((results["old"]["method"] + twin, severity, component))
-            new = keyed["new"].get((results["new"]["method"] + twin, severity, component))
-            if old is None or new is None:
-                continue
-            moved = lambda r: f"{r['moved_clean_m']:.3f}" if "moved_clean_m" in r else ""  # noqa: E731
-            lines.append(
-                f"| {severity:g} {component}{twin} | {on['l2_m']:.3f} | {old['l2_m']:.3f} | {new['l2_m']:.3f} | "
-                f"{on['chamfer_m']:.3f} | {old['chamfer_m']:.3f} | {new['chamfer_m']:.3f} | "
-                f"{old['heading_deg']:.2f} | {new['heading_deg']:.2f} | {moved(old)} | {moved(new)} |"
-            )
+            for field in ("l2_m", "chamfer_m", "heading_deg", "moved_clean_m"):
+                on = _over_seeds(results["old"]["runs"], ("identity", severity, component), field)
+                old, *xs = (
+                    _over_seeds(results[n]["runs"], (results[n]["method"] + twin, severity, component), field)
+                    for n in ["old", *others]
+                )
+                if old is None or any(x is None for x in xs):
+                    continue
+                cells = " | ".join(f"{fmt(x)} | {z(x, old)}" for x in xs)
+                lines.append(
+                    f"| {severity:g} {component}{twin} | {field} | {fmt(on)} | {fmt(old)} | {cells} |"
+                )
     return "\n".join(lines)
 
 
@@ -564,7 +622,7 @@ def run_quality(args, root: Path) -> dict:
     print(f"data {root}; work folder {out}")
     results = {}
     if "map" in args.quality:
-        results["map"] = run_map_quality(root, out, args.quick)
+        results["map"] = run_map_quality(root, out, tuple(args.seeds), args.quick, args.map_refiners)
     if "predict" in args.quality:
         quick = args.quick or args.predict_quick
         results["predict"] = run_predict_quality(root, out, tuple(args.seeds), args.horizon, quick)
@@ -609,7 +667,16 @@ def main() -> None:
         default=None,
         help="old against new defaults, trained: bench-map's and bench-predict's numbers",
     )
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="--quality predict: seeds")
+    parser.add_argument(
+        "--map-refiners",
+        nargs="+",
+        choices=list(MAP_REFINERS),
+        default=None,
+        help="--quality map: these (with old)",
+    )
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", default=[0, 1, 2], help="--quality: seeds of both benchmarks"
+    )
     parser.add_argument(
         "--predict-quick", action="store_true", help="--quality predict: bench-predict's quick budget"
     )

@@ -194,6 +194,27 @@ def test_diffusion_loss_regresses_the_ground_truth():
     handle.remove()
 
 
+def test_the_tangent_term_reaches_the_point_stages_only():
+    """``tangent_weight`` adds the segment error of the rows with ordered points (pt2pl, cart);
+    pl2pl's rows hold one vector each, so its loss is unchanged; a negative weight is refused."""
+    encoder = make_encoder()
+    data, _ = make_batch()
+    handle = perturb(wrap_map_encoder(encoder, refiners(STAGES, 2), stages=STAGES))
+    for stage in STAGES:
+        one = QCNetMapDiffusion(encoder, {stage: handle.diffusion[stage]}, (stage,))
+        plain, tangent = (
+            one.diffusion_loss(data, torch.Generator().manual_seed(0), tangent_weight=w) for w in (0.0, 1.0)
+        )
+        one.remove()
+        if stage == "pl2pl":
+            assert torch.equal(plain, tangent)
+        else:
+            assert tangent > plain, stage
+    with pytest.raises(ValueError, match="tangent_weight"):
+        handle.diffusion_loss(data, tangent_weight=-1.0)
+    handle.remove()
+
+
 def test_host_gradient_scales_only_the_refiners_share():
     data = make_scene(1)
     data["map_point"].position = data["map_point"].position.clone().requires_grad_(True)

@@ -1,0 +1,60 @@
+"""``benchmarks/qcnet_cost.py --quality map``: a finished run is reused only for its own config,
+and the table puts each default against the old one in seed spreads."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import pytest
+
+from mapdiffusion.bench import map_bench as mb
+from mapdiffusion.bench.map_methods import LearnedMethod
+
+SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "qcnet_cost.py"
+
+
+@pytest.fixture(scope="module")
+def qcnet_cost():
+    spec = importlib.util.spec_from_file_location("qcnet_cost", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def config(seed=0, tangent=0.0):
+    method = LearnedMethod("unet1d", "unet1d", tangent_weight=tangent)
+    return replace(mb.BenchConfig(), methods=(method,), hidden_dim=16, depth=1, seed=seed)
+
+
+def test_a_finished_run_is_reused_only_for_the_same_config(qcnet_cost, tmp_path):
+    stored = json.loads(json.dumps(asdict(config())))
+    del stored["methods"][0]["tangent_weight"]  # written before the field: its default fills in
+    (tmp_path / "results.json").write_text(json.dumps({"config": stored, "rows": []}))
+    assert qcnet_cost._finished(tmp_path, config()) is not None
+    assert qcnet_cost._finished(tmp_path, config(seed=1)) is None
+    assert qcnet_cost._finished(tmp_path, config(tangent=1.0)) is None
+    assert qcnet_cost._finished(tmp_path / "absent", config()) is None
+
+
+def row(method, l2, severity=1.0, component="all"):
+    return dict(method=method, severity=severity, component=component, l2_m=l2, chamfer_m=l2, heading_deg=l2)
+
+
+def test_the_table_gives_seed_means_and_the_distance_in_seed_spreads(qcnet_cost):
+    results = {
+        "old": {
+            "method": "transformer",
+            "runs": {
+                0: [row("identity", 2.0), row("transformer", 1.0)],
+                1: [row("identity", 2.0), row("transformer", 1.2)],
+            },
+        },
+        "new": {"method": "unet1d", "runs": {0: [row("unet1d", 1.3)], 1: [row("unet1d", 1.5)]}},
+    }
+    lines = qcnet_cost.map_quality_table(results).splitlines()
+    l2 = next(line for line in lines if "| l2_m |" in line)
+    # old 1.1 ± 0.1, new 1.4 ± 0.1: 0.3 apart, sqrt(0.02) = 0.141 combined, +2.1 spreads
+    assert l2 == "| 1 all | l2_m | 2.000 ± 0.000 | 1.100 ± 0.100 | 1.400 ± 0.100 | +2.1 |"
