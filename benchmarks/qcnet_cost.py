@@ -32,10 +32,12 @@ disturbed call is the closest to the intrinsic cost. At 1 and 2 threads
     python benchmarks/qcnet_cost.py --stages pl2pl all --inducing 4 8  # pl2pl's set attention, cheaper
     python benchmarks/qcnet_cost.py --quick          # smoke test: one map, 1 thread, 1 repeat
     python benchmarks/qcnet_cost.py --quality map predict --predict-quick --seeds 0 1 2
+    python benchmarks/qcnet_cost.py --quality map --map-refiners new new+tangent --work runs/q
 
 ``--quality`` trains the old and the new defaults side by side on the two benchmarks' data and
 protocols: ``map``, bench-map's default run with one learned method, the cart stage's refiner
-(:data:`MAP_REFINERS`) on the map benchmark's Cartesian patches; ``predict``, bench-predict's
+(:data:`MAP_REFINERS`) on the map benchmark's Cartesian patches, every seed of ``--seeds`` (a run
+already in ``--work`` with the same config is read back); ``predict``, bench-predict's
 QCNet-style rows for every stage (``--predict-quick``: its quick budget). The tables give the
 default setting of each on the test split. Without the data folder the script says so and exits.
 """
