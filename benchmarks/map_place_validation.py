@@ -72,6 +72,8 @@ def main() -> None:
     parser.add_argument("--steps", nargs="+", type=int, default=[600])
     parser.add_argument("--neighbours", nargs="+", type=int, default=[0])
     parser.add_argument("--core", default="unet1d", choices=["unet1d", "transformer"])
+    parser.add_argument("--hidden", type=int, default=BenchConfig.hidden_dim, help="refiner width")
+    parser.add_argument("--depth", type=int, default=BenchConfig.depth, help="refiner depth")
     parser.add_argument("--ends", nargs="+", type=int, default=[0], help="nearest endpoints per point")
     parser.add_argument("--tracks", action="store_true", help="neighbour layers also read agent tracks")
     parser.add_argument("--rotate", type=float, default=0.0, help="rotation augmentation (deg)")
@@ -156,6 +158,8 @@ def main() -> None:
         name += f"/draws={args.draws}" if args.draws != cfg.num_draws else ""
         name += f"/lr={args.lr:g}" if args.lr != cfg.lr else ""
         name += f"/seed={args.seed}" if args.seed != cfg.seed else ""
+        name += f"/hidden={args.hidden}" if args.hidden != cfg.hidden_dim else ""
+        name += f"/depth={args.depth}" if args.depth != cfg.depth else ""
         name += (f"/trust+smooth({unit})" if smooth else "/trust") if trust else ""
         name += f"/tangent={tangent:g}" if tangent else ""
         name += "/no-geometry" if trust and not geometry else ""
@@ -175,8 +179,8 @@ def main() -> None:
         model = mm.build_model(
             method,
             t_trunc,
-            cfg.hidden_dim,
-            cfg.depth,
+            args.hidden,
+            args.depth,
             smoothing[unit] if smooth else 0.0,
             unit,
             bool(geometry),
