@@ -374,7 +374,9 @@ class QCNetMapDiffusion(nn.Module):
             generator: random source of the steps and noise.
             tangent_weight: :meth:`MapDiffusion.loss`'s tangent term, on the segments between
                 consecutive points of a row (pt2pl and cart; pl2pl's rows are single vectors,
-                so it adds nothing there).
+                so it adds nothing there). 1 is better than 0 for the default cart refiner on
+                every L2, Chamfer and heading number of the place-held-out validation
+                (docs/benchmarks.md); it is not validated on pt2pl's descriptors.
 
         Returns:
             A scalar tensor; 0, with a gradient path to every refiner parameter, when no stage
