@@ -74,6 +74,12 @@ def main() -> None:
     parser.add_argument("--core", default="unet1d", choices=["unet1d", "transformer"])
     parser.add_argument("--hidden", type=int, default=BenchConfig.hidden_dim, help="refiner width")
     parser.add_argument("--depth", type=int, default=BenchConfig.depth, help="refiner depth")
+    parser.add_argument(
+        "--deterministic-fraction",
+        type=float,
+        default=BenchConfig.deterministic_fraction,
+        help="share of training scenes given the deterministic start",
+    )
     parser.add_argument("--ends", nargs="+", type=int, default=[0], help="nearest endpoints per point")
     parser.add_argument("--tracks", action="store_true", help="neighbour layers also read agent tracks")
     parser.add_argument("--rotate", type=float, default=0.0, help="rotation augmentation (deg)")
@@ -160,6 +166,8 @@ def main() -> None:
         name += f"/seed={args.seed}" if args.seed != cfg.seed else ""
         name += f"/hidden={args.hidden}" if args.hidden != cfg.hidden_dim else ""
         name += f"/depth={args.depth}" if args.depth != cfg.depth else ""
+        frac = args.deterministic_fraction
+        name += f"/deterministic={frac:g}" if frac != cfg.deterministic_fraction else ""
         name += (f"/trust+smooth({unit})" if smooth else "/trust") if trust else ""
         name += f"/tangent={tangent:g}" if tangent else ""
         name += "/no-geometry" if trust and not geometry else ""
@@ -196,7 +204,7 @@ def main() -> None:
             cfg.batch_size,
             args.lr,
             args.seed,
-            deterministic_fraction=cfg.deterministic_fraction,
+            deterministic_fraction=args.deterministic_fraction,
             rotation_deg=args.rotate,
         )
         if trust and args.spread_steps:
@@ -211,7 +219,7 @@ def main() -> None:
                 cfg.batch_size,
                 lr,
                 args.seed + 1,
-                deterministic_fraction=cfg.deterministic_fraction,
+                deterministic_fraction=args.deterministic_fraction,
             )
         seconds = time.perf_counter() - start
 
