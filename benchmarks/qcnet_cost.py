@@ -493,10 +493,12 @@ def run_map_quality(
 
 def _over_seeds(runs: dict, key: tuple, field: str) -> tuple[float, float] | None:
     """Mean and population std of ``field`` over the seeds' rows keyed (method, severity, component)."""
-    values = []
-    for rows in runs.values():
-        hit = [r[field] for r in rows if (r["method"], r["severity"], r["component"]) == key and field in r]
-        values += hit
+    values = [
+        r[field]
+        for rows in runs.values()
+        for r in rows
+        if (r["method"], r["severity"], r["component"]) == key and field in r
+    ]
     if not values:
         return None
     return statistics.fmean(values), statistics.pstdev(values)
