@@ -78,9 +78,18 @@ from .qcnet_relations import (
     polar_order,
     pt2pl_relation,
 )
-from .qcnet_stages import STAGES, default_diffusion, fit_scales, host_scales, scale_advice, validate_stage
+from .qcnet_stages import (
+    DETERMINISTIC_FRACTION,
+    STAGES,
+    default_diffusion,
+    fit_scales,
+    host_scales,
+    scale_advice,
+    validate_stage,
+)
 
 __all__ = [
+    "DETERMINISTIC_FRACTION",
     "GT_KEYS",
     "GT_POINT_ORIENTATION",
     "GT_POINT_POSITION",
@@ -360,7 +369,11 @@ class QCNetMapDiffusion(nn.Module):
         self.remove()
 
     def diffusion_loss(
-        self, data: HeteroData, generator: torch.Generator | None = None, tangent_weight: float = 0.0
+        self,
+        data: HeteroData,
+        generator: torch.Generator | None = None,
+        tangent_weight: float = 0.0,
+        deterministic_fraction: float = DETERMINISTIC_FRACTION,
     ) -> torch.Tensor:
         """The summed diffusion loss (:meth:`MapDiffusion.loss`) of the active stages.
 
@@ -377,6 +390,10 @@ class QCNetMapDiffusion(nn.Module):
                 so it adds nothing there). 1 is better than 0 for the default cart refiner on
                 every L2, Chamfer and heading number of the place-held-out validation
                 (docs/benchmarks.md); it is not validated on pt2pl's descriptors.
+            deterministic_fraction: the share of graphs of a batch (each drawn independently) a
+                stage trains at the deterministic start its refinement begins from (step
+                ``t_trunc``, no noise; :meth:`MapDiffusion.loss`); the rest at a drawn step with
+                noise. See :data:`DETERMINISTIC_FRACTION`.
 
         Returns:
             A scalar tensor; 0, with a gradient path to every refiner parameter, when no stage
@@ -405,14 +422,19 @@ class QCNetMapDiffusion(nn.Module):
                 point_mask,
                 generator=generator,
                 tangent_weight=tangent_weight,
+                deterministic_fraction=deterministic_fraction,
             )
         return total
 
     def forward(
-        self, data: HeteroData, generator: torch.Generator | None = None, tangent_weight: float = 0.0
+        self,
+        data: HeteroData,
+        generator: torch.Generator | None = None,
+        tangent_weight: float = 0.0,
+        deterministic_fraction: float = DETERMINISTIC_FRACTION,
     ) -> torch.Tensor:
         """Same as :meth:`diffusion_loss`."""
-        return self.diffusion_loss(data, generator, tangent_weight)
+        return self.diffusion_loss(data, generator, tangent_weight, deterministic_fraction)
 
     def stage_rows(self, data: HeteroData, stage: str) -> StageRows:
         """One stage's online rows, their refinement and (when stored) their ground truth.

@@ -74,6 +74,14 @@ DEFAULT_DENOISERS: dict[str, dict[str, object]] = {
     "pl2pl": {"kind": "transformer", "hidden_dim": 16, "depth": 1, "num_heads": 1},
 }
 
+DETERMINISTIC_FRACTION = 0.75
+"""The share of graphs :meth:`~mapdiffusion.adapters.qcnet.QCNetMapDiffusion.diffusion_loss` trains
+at the deterministic start (step ``t_trunc``, no noise), where refinement begins; the rest at a
+drawn step with noise. Chosen for the default cart refiner on the place-held-out validation
+(``benchmarks/map_place_validation.py``, docs/benchmarks.md): 0.75 is better than 0 (the paper's
+objective) and 0.5 on every L2, Chamfer and heading cell; at 0.95 and above the refiner no longer
+learns to remove per-point jitter."""
+
 
 def stage_codec(
     stage: str,

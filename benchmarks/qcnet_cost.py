@@ -60,7 +60,7 @@ import torch
 from torch_geometric.data import Batch, HeteroData
 
 from mapdiffusion.adapters.qcnet import STAGES, default_diffusion, with_ground_truth, wrap_map_encoder
-from mapdiffusion.adapters.qcnet_stages import DEFAULT_DENOISERS
+from mapdiffusion.adapters.qcnet_stages import DEFAULT_DENOISERS, DETERMINISTIC_FRACTION
 from mapdiffusion.denoisers import transformer
 from mapdiffusion.models import QCNetMapEncoder
 from mapdiffusion.models.map_heterodata import map_to_heterodata
@@ -404,14 +404,19 @@ def run_cost(args, maps: list[tuple[str, HeteroData]]) -> dict:
 _OLD = OLD_DEFAULTS["cart"]
 _NEW = DEFAULT_DENOISERS["cart"]
 MAP_REFINERS = {
-    "old": (_OLD["core"], _OLD["hidden_dim"], _OLD["depth"], 0.0),
-    "new": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"], 0.0),
-    "new+tangent": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"], 1.0),
+    "old": (_OLD["core"], _OLD["hidden_dim"], _OLD["depth"], 0.0, None),
+    "new": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"], 0.0, None),
+    "new+tangent": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"], 1.0, None),
+    "new+start": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"], 0.0, DETERMINISTIC_FRACTION),
+    "new+tangent+start": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"], 1.0, DETERMINISTIC_FRACTION),
 }
 """The map benchmark's refiner (``mapdiffusion.bench.map_bench``: Cartesian codec, 4 heads) as the
-cart stage's old and new default denoiser, and the new one trained with the tangent term of
-``MapDiffusion.loss`` (``QCNetMapDiffusion.diffusion_loss(tangent_weight=1)``): (core, hidden,
-depth, tangent_weight). ``--map-refiners`` picks some."""
+cart stage's old and new default denoiser, the new one trained with the tangent term of
+``MapDiffusion.loss`` (``QCNetMapDiffusion.diffusion_loss(tangent_weight=1)``), and both trained
+with the adapter's share of deterministic starts (:data:`DETERMINISTIC_FRACTION`) instead of
+bench-map's (``new+start`` is what ``diffusion_loss`` trains by default): (core, hidden, depth,
+tangent_weight, deterministic_fraction or None for ``BenchConfig``'s). ``--map-refiners`` picks
+some."""
 
 PREDICT_COLUMNS = ("minADE", "minFDE", "MR")
 
@@ -469,10 +474,12 @@ def run_map_quality(
     results = {name: {"method": MAP_REFINERS[name][0], "runs": {}, "seconds": 0.0} for name in names}
     for seed in seeds:  # seeds outermost: a run stopped early still holds paired seeds
         for name in names:
-            core, hidden, depth, tangent = MAP_REFINERS[name]
+            core, hidden, depth, tangent, start = MAP_REFINERS[name]
             method = LearnedMethod(core, core, tangent_weight=tangent)
             base = mb.BenchConfig.quick() if quick else mb.BenchConfig()
             cfg = replace(base, methods=(method,), hidden_dim=hidden, depth=depth, seed=seed)
+            if start is not None:
+                cfg = replace(cfg, deterministic_fraction=start)
             folder = out / "map" / f"{name}_seed{seed}"
             result = _finished(folder, cfg)
             started = time.perf_counter()
@@ -483,7 +490,8 @@ def run_map_quality(
             results[name]["runs"][seed] = _map_rows(result, core)
             results[name]["seconds"] += seconds
             print(
-                f"  bench-map, {name} ({core}, hidden {hidden}, depth {depth}, tangent {tangent:g}), seed {seed}: "
+                f"  bench-map, {name} ({core}, hidden {hidden}, depth {depth}, tangent {tangent:g}, "
+                f"deterministic starts {cfg.deterministic_fraction:g}), seed {seed}: "
                 + ("read from its folder" if reused else f"{seconds:.0f} s"),
                 flush=True,
             )

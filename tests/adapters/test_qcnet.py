@@ -17,6 +17,7 @@ import torch
 from torch_geometric.data import Batch
 
 from mapdiffusion.adapters.qcnet import (
+    DETERMINISTIC_FRACTION,
     GT_KEYS,
     STAGES,
     QCNetMapDiffusion,
@@ -212,6 +213,30 @@ def test_the_tangent_term_reaches_the_point_stages_only():
             assert tangent > plain, stage
     with pytest.raises(ValueError, match="tangent_weight"):
         handle.diffusion_loss(data, tangent_weight=-1.0)
+    handle.remove()
+
+
+def test_the_deterministic_fraction_trains_at_the_start_refinement_begins_from():
+    """At fraction 1 every stage trains at ``t_trunc`` without noise, so the loss does not depend
+    on the generator; at 0 it does; the default is :data:`DETERMINISTIC_FRACTION`; a fraction
+    outside [0, 1] is refused by name."""
+    encoder = make_encoder()
+    data, _ = make_batch()
+    handle = perturb(wrap_map_encoder(encoder, refiners(STAGES, 2), stages=STAGES))
+    for stage in STAGES:
+        one = QCNetMapDiffusion(encoder, {stage: handle.diffusion[stage]}, (stage,))
+
+        def loss(seed: int, one=one, **kw) -> torch.Tensor:
+            return one.diffusion_loss(data, torch.Generator().manual_seed(seed), **kw)
+
+        assert torch.equal(loss(0, deterministic_fraction=1.0), loss(1, deterministic_fraction=1.0)), stage
+        assert not torch.equal(loss(0, deterministic_fraction=0.0), loss(1, deterministic_fraction=0.0)), (
+            stage
+        )
+        assert torch.equal(loss(3), loss(3, deterministic_fraction=DETERMINISTIC_FRACTION)), stage
+        one.remove()
+    with pytest.raises(ValueError, match="deterministic_fraction"):
+        handle.diffusion_loss(data, deterministic_fraction=1.5)
     handle.remove()
 
 

@@ -58,3 +58,28 @@ def test_the_table_gives_seed_means_and_the_distance_in_seed_spreads(qcnet_cost)
     l2 = next(line for line in lines if "| l2_m |" in line)
     # old 1.1 ± 0.1, new 1.4 ± 0.1: 0.3 apart, sqrt(0.02) = 0.141 combined, +2.1 spreads
     assert l2 == "| 1 all | l2_m | 2.000 ± 0.000 | 1.100 ± 0.100 | 1.400 ± 0.100 | +2.1 |"
+
+
+def test_each_refiner_trains_with_its_own_tangent_weight_and_share_of_deterministic_starts(
+    qcnet_cost, tmp_path, monkeypatch
+):
+    """``new+tangent+start`` is trained as the adapter's ``diffusion_loss`` trains by default;
+    the others keep bench-map's share."""
+    from mapdiffusion.adapters.qcnet_stages import DETERMINISTIC_FRACTION
+
+    seen = {}
+
+    def run(root, folder, cfg):
+        seen[folder.name] = cfg
+        folder.mkdir(parents=True)
+        return {"rows": []}
+
+    monkeypatch.setattr(mb, "run", run)
+    qcnet_cost.run_map_quality(tmp_path, tmp_path, seeds=(0,), names=("new", "new+tangent+start"))
+    assert set(seen) == {"old_seed0", "new_seed0", "new+tangent+start_seed0"}
+    start = seen["new+tangent+start_seed0"]
+    assert start.deterministic_fraction == DETERMINISTIC_FRACTION
+    assert start.methods[0].tangent_weight == 1.0
+    for name in ("old_seed0", "new_seed0"):
+        assert seen[name].deterministic_fraction == mb.BenchConfig().deterministic_fraction
+        assert seen[name].methods[0].tangent_weight == 0.0
