@@ -29,6 +29,7 @@ from mapdiffusion.bench.map_data import build_patch_set, simulate, training_draw
 from mapdiffusion.bench.map_report import coverage, score, spearman
 from mapdiffusion.data import discover_scenes, split_scenes
 from mapdiffusion.evaluation.baselines import Baseline, apply_baseline, tune_baseline
+from mapdiffusion.smoothing import length_lambda, whittaker_smooth
 
 CONDITIONS = (
     (1.0, "all"),
@@ -64,6 +65,14 @@ def movement_parts(before: np.ndarray, after: np.ndarray, valid: np.ndarray) -> 
     }
 
 
+def post_smoothed(refined: np.ndarray, valid: np.ndarray, lam: float) -> np.ndarray:
+    """``refined`` ``(B, N, P, 2)`` through the smoothing spline of strength ``lam`` (m³) along each
+    valid element (``valid`` ``(B, N)``), as the trust head's smoothing candidates are made."""
+    x = torch.as_tensor(refined, dtype=torch.float64)
+    pm = torch.as_tensor(valid)[..., None].expand(x.shape[:3])
+    return whittaker_smooth(x, pm, length_lambda(x, pm, lam)).numpy().astype(refined.dtype)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, required=True)
@@ -92,6 +101,16 @@ def main() -> None:
         "--spread-steps", type=int, default=BenchConfig.spread_steps, help="spread stage (trust; 0: none)"
     )
     parser.add_argument("--tangent", nargs="+", type=float, default=[0.0], help="tangent loss weights")
+    parser.add_argument(
+        "--smoothing-step", type=float, default=0.0, help="λ (m³) of the learned smoothing step (0: none)"
+    )
+    parser.add_argument(
+        "--post-smooth",
+        nargs="+",
+        type=int,
+        default=[0],
+        help="1: the refined map through the smoothing spline of the trust candidates (λ per metre)",
+    )
     parser.add_argument("--smooth", nargs="+", type=int, default=[1], help="1: smoothing candidates (trust)")
     parser.add_argument(
         "--geometry", nargs="+", type=int, default=[1], help="1: trust head reads range, length"
@@ -145,7 +164,7 @@ def main() -> None:
         )
     )
     grid = [
-        (steps, k, ends, trust, tangent, smooth, unit, geometry)
+        (steps, k, ends, trust, tangent, smooth, unit, geometry, post)
         for steps in args.steps
         for k in args.neighbours
         for ends in args.ends
@@ -154,9 +173,11 @@ def main() -> None:
         for smooth in (args.smooth if trust else [0])
         for unit in (args.smoothing_unit if smooth else args.smoothing_unit[:1])
         for geometry in (args.geometry if trust else args.geometry[:1])
+        for post in args.post_smooth
         if k or not ends
     ]
-    for steps, k, ends, trust, tangent, smooth, unit, geometry in grid:
+    trained: dict = {}  # a post-smoothed row reuses the model trained for its unsmoothed twin
+    for steps, k, ends, trust, tangent, smooth, unit, geometry, post in grid:
         name = f"{args.core}/steps={steps}/neighbours={k}" + ("+tracks" if args.tracks and k else "")
         name += f"/ends={ends}" if ends else ""
         name += f"/rotate={args.rotate:g}" if args.rotate else ""
@@ -170,10 +191,13 @@ def main() -> None:
         name += f"/deterministic={frac:g}" if frac != cfg.deterministic_fraction else ""
         name += (f"/trust+smooth({unit})" if smooth else "/trust") if trust else ""
         name += f"/tangent={tangent:g}" if tangent else ""
+        name += f"/smoothing-step={args.smoothing_step:g}" if args.smoothing_step else ""
         name += "/no-geometry" if trust and not geometry else ""
         name += (
             f"/spread-steps={args.spread_steps}" if trust and args.spread_steps != cfg.spread_steps else ""
         )
+        key = name
+        name += f"/post-smooth(λ={smoothing['length']:g} m³)" if post else ""
         method = mm.LearnedMethod(
             name,
             args.core,
@@ -182,50 +206,54 @@ def main() -> None:
             ends=ends,
             trust=bool(trust),
             tangent_weight=tangent,
+            smoothing=args.smoothing_step,
         )
-        torch.manual_seed(args.seed)  # the initial weights, as bench-map seeds them
-        model = mm.build_model(
-            method,
-            t_trunc,
-            args.hidden,
-            args.depth,
-            smoothing[unit] if smooth else 0.0,
-            unit,
-            bool(geometry),
-        )
-        start = time.perf_counter()
-        mm.train_model(
-            model,
-            method,
-            train,
-            online,
-            joint,
-            steps,
-            cfg.batch_size,
-            args.lr,
-            args.seed,
-            deterministic_fraction=args.deterministic_fraction,
-            rotation_deg=args.rotate,
-        )
-        if trust and args.spread_steps:
-            lr = args.lr * mm.SPREAD_LR_FACTOR
-            mm.fit_spread(
+        if key not in trained:
+            torch.manual_seed(args.seed)  # the initial weights, as bench-map seeds them
+            model = mm.build_model(
+                method,
+                t_trunc,
+                args.hidden,
+                args.depth,
+                smoothing[unit] if smooth else 0.0,
+                unit,
+                bool(geometry),
+            )
+            start = time.perf_counter()
+            mm.train_model(
                 model,
                 method,
                 train,
                 online,
                 joint,
-                args.spread_steps,
+                steps,
                 cfg.batch_size,
-                lr,
-                args.seed + 1,
+                args.lr,
+                args.seed,
                 deterministic_fraction=args.deterministic_fraction,
+                rotation_deg=args.rotate,
             )
-        seconds = time.perf_counter() - start
+            if trust and args.spread_steps:
+                lr = args.lr * mm.SPREAD_LR_FACTOR
+                mm.fit_spread(
+                    model,
+                    method,
+                    train,
+                    online,
+                    joint,
+                    args.spread_steps,
+                    cfg.batch_size,
+                    lr,
+                    args.seed + 1,
+                    deterministic_fraction=args.deterministic_fraction,
+                )
+            seconds = time.perf_counter() - start
+            trained[key] = model, seconds
+        model, seconds = trained[key]
 
         picked: dict = {}  # per condition: shares of each candidate, and (trust) the spread
 
-        def refined(sim, model=model, method=method, picked=picked):
+        def refined(sim, model=model, method=method, picked=picked, post=post):
             choices: list = []
             out = mm.refine_set(
                 model,
@@ -240,6 +268,8 @@ def main() -> None:
                 choices=choices,
             )
             out, spread = out if method.trust else (out, None)
+            if post:
+                out = post_smoothed(out, sim.online_mask, smoothing["length"])
             counts = np.bincount(choices, minlength=4) / max(len(choices), 1)
             picked[len(picked)] = ([round(float(c), 3) for c in counts], out, spread)
             return out

@@ -49,6 +49,14 @@ class MapDiffusionConfig:
         trust: build a :class:`~mapdiffusion.denoisers.trust.TrustHead` that decides per element
             whether to apply the correction and predicts each returned point's error; ``None``
             refines every element and predicts no error.
+        smoothing: ``λ`` (the codec's physical length unit cubed, m³ for Cartesian maps: a cubic
+            smoothing spline's strength per unit of length) of a learned smoothing step after the
+            denoiser: :meth:`MapDiffusion.refine` returns ``x̂ + g·(S_λ(x̂) - x̂)`` on the linear
+            channels, ``S_λ`` the smoothing spline of :mod:`mapdiffusion.smoothing` and ``g`` one
+            learned number that starts at 0 (a fresh model is still the identity), trained on the
+            deterministic-start rows of :meth:`MapDiffusion.loss` (``deterministic_fraction > 0``).
+            0 (the default) builds no step. Needs linear channels, and no ``trust`` head (which
+            has its own smoothed candidates).
     """
 
     codec: FeatureCodec = field(default_factory=cartesian)
@@ -59,9 +67,18 @@ class MapDiffusionConfig:
     loss_reduction: str = "mean"
     min_points: int = 2
     trust: TrustConfig | None = None
+    smoothing: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "prediction", Prediction(self.prediction).value)
+        if not (0.0 <= float(self.smoothing) < float("inf")):
+            raise ValueError(f"smoothing must be a finite number >= 0, got {self.smoothing!r}")
+        if self.smoothing > 0 and (self.trust is not None or not self.codec.linear_dims):
+            raise ValueError(
+                "smoothing > 0 needs a codec with linear channels and no trust head (whose "
+                f"candidates are smoothed by trust.smoothing); got trust={self.trust!r}, "
+                f"linear channels {self.codec.linear_dims}"
+            )
         if self.loss_reduction not in ("mean", "sum"):
             raise ValueError(f"loss_reduction must be 'mean' or 'sum', got {self.loss_reduction!r}")
         latent = self.codec.latent_dim
@@ -92,6 +109,7 @@ class MapDiffusionConfig:
             "loss_reduction": self.loss_reduction,
             "min_points": self.min_points,
             "trust": None if self.trust is None else self.trust.to_dict(),
+            "smoothing": self.smoothing,
         }
 
     @classmethod

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -19,73 +18,14 @@ from mapdiffusion._validation import (
 )
 from mapdiffusion.config import MapDiffusionConfig
 from mapdiffusion.denoisers import build_denoiser
-from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_REFINED, TrustHead, smoothed
+from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_REFINED, TrustHead, smooth_linear, smoothed
+from mapdiffusion.outputs import LossDraws, RefineOutput, SampleOutput
 from mapdiffusion.schedules import NoiseSchedule, Prediction, Truncation, from_x0
 
-
-@dataclass(frozen=True)
-class LossDraws:
-    """The random draws of one :meth:`MapDiffusion.loss` call, one row per scene.
-
-    Drawn by :meth:`MapDiffusion.draw_loss` and handed back through ``loss(draws=...)``, they let a
-    caller fix the randomness of a batch, for instance to draw it once for a global batch and give
-    each data-parallel rank its rows (:meth:`rows`), so that the ranks' averaged update equals one
-    process on the whole batch.
-
-    Shapes:
-        t ``(B,)`` int64 steps in ``[1, t_trunc]``; eps ``(B, N, P, latent_dim)``; start ``(B,)``
-        bool (the scenes given the deterministic start) or None when no fraction was asked for.
-    """
-
-    t: torch.Tensor
-    eps: torch.Tensor
-    start: torch.Tensor | None = None
-
-    def rows(self, index) -> LossDraws:
-        """The draws of the scenes ``index`` selects (an index tensor, slice or bool mask)."""
-        return LossDraws(self.t[index], self.eps[index], None if self.start is None else self.start[index])
-
-
-@dataclass(frozen=True)
-class RefineOutput:
-    """Attributes:
-    refined: ``(B, N, P, D_in)`` the refined map in physical units; invalid points are returned
-        exactly as given.
-    timesteps: ``(k + 1,)`` the steps visited, ``t_trunc`` first and ``0`` last.
-    refined_elements: ``(B, N)`` bool, the elements that were changed (the others are returned
-        bit for bit); ``None`` when every element was refined.
-    choice: ``(B, N)`` int, the candidate returned for each element
-        (:data:`~mapdiffusion.denoisers.trust.CANDIDATES`: 0 the online element, 1 its refinement,
-        2 and 3 the two smoothed); ``None`` without a trust head.
-    trust: ``(B, N)`` the trust head's probability that changing an element lowers its error.
-    spread: ``(B, N, P)`` the trust head's predicted error ``sqrt(E‖refined - truth‖²)`` of each
-        returned point over the codec's linear channels, in their unit (m for Cartesian maps);
-        0 at invalid points.
-    ``trust`` and ``spread`` are ``None`` for a model built without a trust head.
-    """
-
-    refined: torch.Tensor
-    timesteps: torch.Tensor
-    refined_elements: torch.Tensor | None = None
-    trust: torch.Tensor | None = None
-    spread: torch.Tensor | None = None
-    choice: torch.Tensor | None = None
-
-
-@dataclass(frozen=True)
-class SampleOutput:
-    """Attributes:
-    samples: ``(K, B, N, P, D_in)`` hypotheses.
-    mean: ``(B, N, P, D_in)`` their mean (angles: the decoded mean latent).
-    spread: ``(B, N, P)`` per-point spread, ``sqrt(mean_k ‖x_k - mean‖²)`` over the codec's linear
-        channels, in their unit (m for Cartesian maps).
-    timesteps: ``(k + 1,)`` the steps visited.
-    """
-
-    samples: torch.Tensor
-    mean: torch.Tensor
-    spread: torch.Tensor
-    timesteps: torch.Tensor
+SMOOTHING_GAIN = 16.0
+"""The smoothing step's gate is ``SMOOTHING_GAIN·w`` for its parameter ``w``: an optimiser's step on
+``w`` (about the learning rate, for Adam) moves the gate 16 times as far, so the one number opens
+within the few hundred steps of a benchmark run as well as over a host's long training."""
 
 
 class MapDiffusion(nn.Module):
@@ -131,6 +71,9 @@ class MapDiffusion(nn.Module):
                 sigma * physical,
                 len(self.codec.linear_dims),
             )
+
+        # MapDiffusionConfig.smoothing's learned step, gate SMOOTHING_GAIN·w; w = 0: the identity
+        self.smoothing_weight = nn.Parameter(torch.zeros(())) if cfg.smoothing > 0 else None
 
     # ------------------------------------------------------------------ inputs
     def _prepare(self, name, x, element_mask, point_mask):
@@ -194,6 +137,13 @@ class MapDiffusion(nn.Module):
             x_t, t, element_mask, point_mask, cond, cond_mask, element_class, context, context_mask
         )
         return self._x0_from(x_scaled, raw, t, ab)
+
+    def _smoothing_step(self, z: torch.Tensor, point_mask: torch.Tensor) -> torch.Tensor:
+        """``z + g·(S_λ(z) - z)`` on the linear channels (``MapDiffusionConfig.smoothing``)."""
+        if self.smoothing_weight is None:
+            return z
+        smooth = smooth_linear(z, point_mask, self.config.smoothing, "length", self.codec.scale)
+        return z + (SMOOTHING_GAIN * self.smoothing_weight).to(z.dtype) * (smooth - z)
 
     def _x0_from(self, x_scaled, raw, t, ab):
         if self.prediction is Prediction.X0:
@@ -297,6 +247,9 @@ class MapDiffusion(nn.Module):
             start = torch.ones(b, dtype=torch.bool, device=x.device)
         ctx = self._context(context_polylines, context_mask, b)
         x0_hat = self._x0_hat(x_scaled, t, element_mask, point_mask, cond, cond_mask, element_class, *ctx)
+        if self.smoothing_weight is not None and start is not None:  # refine's step after x̂_0
+            smooth = self._smoothing_step(x0_hat, point_mask)
+            x0_hat = torch.where(start.view(b, *([1] * (x0_hat.dim() - 1))), smooth, x0_hat)
         ab = self.schedule.alpha_bar(t, like=z_online)
         x_t = ab.sqrt() * x_scaled
         pred = from_x0(x0_hat, x_t, ab, self.prediction)
@@ -485,6 +438,12 @@ class MapDiffusion(nn.Module):
             refined, timesteps = sparse.refine_valid_points(
                 self, online, x, masks, num_steps, start, generator
             )
+            if self.smoothing_weight is not None:
+                valid = point_mask[..., None]
+                r = torch.where(valid, refined, 0.0)
+                z_r = self.codec.encode(r)
+                r = self.codec.apply_refinement(r, z_r, self._smoothing_step(z_r, point_mask))
+                refined = torch.where(valid, r, online)
             return RefineOutput(refined, timesteps)
         z = self.codec.encode(x)
         x_start = z
@@ -504,7 +463,7 @@ class MapDiffusion(nn.Module):
             choice = choice.masked_fill(~element_mask, ONLINE)
             hold = (choice == REFINED) | (choice == SMOOTHED_REFINED)
         out = self._sample_latent(x_start, num_steps, sampler, eta, generator, masks, hold, first)
-        latent = out.sample
+        latent = self._smoothing_step(out.sample, point_mask)
         if choice is not None and self.config.trust is not None:
             latent = self._pick(self._candidates(z, out.sample, point_mask), choice)
         refined = self.codec.apply_refinement(x, z, latent)
@@ -560,7 +519,7 @@ class MapDiffusion(nn.Module):
         out = self._sample_latent(
             z + self.noise_scale() * eps, num_steps, sampler, eta, generator, masks, hold
         )
-        final = out.sample
+        final = self._smoothing_step(out.sample, masks[1])
         if choice is not None:  # held elements pick a candidate built from z alone
             final = self._pick(self._candidates(z, out.sample, masks[1]), choice)
         samples = self.codec.apply_refinement(xk, z, final).reshape(k, b, *x.shape[1:])

@@ -39,6 +39,8 @@ class LearnedMethod:
         trust: build a trust head (``MapDiffusionConfig.trust``): refine only the elements it
             trusts, and predict each point's error.
         tangent_weight: ``MapDiffusion.loss(tangent_weight=...)``.
+        smoothing: ``MapDiffusionConfig.smoothing``, the ``λ`` (m³) of the learned smoothing step
+            after the denoiser (0: none).
     """
 
     name: str
@@ -50,6 +52,7 @@ class LearnedMethod:
     ends: int = 0
     trust: bool = False
     tangent_weight: float = 0.0
+    smoothing: float = 0.0
 
 
 SMOOTHING_GRID = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)
@@ -109,6 +112,7 @@ def build_model(
         )
         if method.trust
         else None,
+        smoothing=method.smoothing,
     )
     return MapDiffusion(cfg)
 

@@ -124,15 +124,24 @@ def _second_difference(z: torch.Tensor, point_mask: torch.Tensor) -> torch.Tenso
 def smoothed(
     z: torch.Tensor, point_mask: torch.Tensor, config: TrustConfig, scale: tuple[float, ...]
 ) -> torch.Tensor:
-    """A smoothing candidate: the first ``len(scale)`` (linear) latent channels of ``z`` smoothed
-    along P with ``config.smoothing`` in ``config.smoothing_unit``; ``scale`` is the codec's
-    physical unit per latent unit of each of those channels, for the spacing of ``"length"``.
+    """A smoothing candidate: :func:`smooth_linear` with ``config.smoothing`` in
+    ``config.smoothing_unit``."""
+    return smooth_linear(z, point_mask, config.smoothing, config.smoothing_unit, scale)
+
+
+def smooth_linear(
+    z: torch.Tensor, point_mask: torch.Tensor, lam: float, unit: str, scale: tuple[float, ...]
+) -> torch.Tensor:
+    """The first ``len(scale)`` (linear) latent channels of ``z`` smoothed along P with ``lam`` per
+    ``unit`` (``"length"``: per physical length cubed; ``"point"``: per point spacing); ``scale`` is
+    the codec's physical unit per latent unit of each of those channels, for the spacing of
+    ``"length"``. The other channels (angles) are returned as they are.
 
     Shapes:
         z ``(B, N, P, D)``, point_mask ``(B, N, P)`` → ``(B, N, P, D)``.
     """
-    n_lin, lam = len(scale), config.smoothing
-    if config.smoothing_unit == "length" and lam > 0:
+    n_lin = len(scale)
+    if unit == "length" and lam > 0:
         physical = z[..., :n_lin] * torch.tensor(scale, dtype=z.dtype, device=z.device)
         lam = length_lambda(physical, point_mask, lam)
     return torch.cat([whittaker_smooth(z[..., :n_lin], point_mask, lam), z[..., n_lin:]], dim=-1)

@@ -1,0 +1,104 @@
+"""``MapDiffusionConfig.smoothing``: a learned smoothing step after the denoiser that starts as the
+identity, is the smoothing spline at gate 1 on every refine path, and trains on the
+deterministic-start rows only."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from mapdiffusion import DenoiserConfig, MapDiffusion, MapDiffusionConfig, TrustConfig
+from mapdiffusion.diffusion import SMOOTHING_GAIN
+from mapdiffusion.smoothing import length_lambda, whittaker_smooth
+
+LAM = 2.0
+
+
+def model(smoothing: float = LAM, **kw) -> MapDiffusion:
+    torch.manual_seed(0)
+    cfg = DenoiserConfig(kind="unet1d", hidden_dim=16, depth=1, num_heads=4)
+    return MapDiffusion(MapDiffusionConfig(denoiser=cfg, smoothing=smoothing, **kw)).double()
+
+
+def jittered(b: int = 2, n: int = 4, p: int = 16) -> torch.Tensor:
+    g = torch.Generator().manual_seed(1)
+    s = torch.linspace(0, 30, p, dtype=torch.float64)
+    line = torch.stack([s, 0.02 * s**2], dim=-1).expand(b, n, p, 2)
+    return line + torch.randn(b, n, p, 2, generator=g, dtype=torch.float64) * 0.3
+
+
+def sparse_mask(b: int, n: int, p: int) -> torch.Tensor:
+    """Most slots padded, so refine takes its valid-points path."""
+    mask = torch.zeros(b, n, p, dtype=torch.bool)
+    mask[:, 0, :6] = True
+    mask[:, 1, :4] = True
+    return mask
+
+
+@pytest.mark.parametrize("path", ["dense", "sparse"])
+def test_a_fresh_step_returns_the_input_and_gate_one_is_the_smoothing_spline(path):
+    x = jittered()
+    mask = torch.ones(x.shape[:3], dtype=torch.bool) if path == "dense" else sparse_mask(*x.shape[:3])
+    x = x.masked_fill(~mask[..., None], float("nan"))  # padded slots come back as given
+    m = model()
+    with torch.no_grad():
+        assert torch.equal(m.refine(x, point_mask=mask).refined.nan_to_num(7.0), x.nan_to_num(7.0))
+        m.smoothing_weight.fill_(1 / SMOOTHING_GAIN)
+        out = m.refine(x, point_mask=mask).refined
+    clean = x.nan_to_num(0.0)
+    expected = whittaker_smooth(clean, mask, length_lambda(clean, mask, LAM))  # the denoiser is still 0
+    torch.testing.assert_close(out[mask], expected[mask])
+    assert torch.isnan(out[~mask]).all()
+    assert (out[mask] - x[mask]).abs().max() > 0.05  # the spline moved the jitter
+
+
+def test_every_hypothesis_of_sample_takes_the_step():
+    x = jittered()
+    m = model()
+    with torch.no_grad():
+        m.smoothing_weight.fill_(1 / SMOOTHING_GAIN)
+        out = m.sample(x, num_samples=2, generator=torch.Generator().manual_seed(0))
+        m.smoothing_weight.fill_(0.0)
+        plain = m.sample(x, num_samples=2, generator=torch.Generator().manual_seed(0))
+    mask = torch.ones(x.shape[:3], dtype=torch.bool)
+    for k in range(2):
+        s = plain.samples[k]
+        torch.testing.assert_close(out.samples[k], whittaker_smooth(s, mask, length_lambda(s, mask, LAM)))
+
+
+def test_the_gate_trains_on_the_deterministic_start_rows_only():
+    x = jittered()
+    target = whittaker_smooth(x, torch.ones(x.shape[:3], dtype=torch.bool), 50.0)
+    m = model()
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    m.loss(x, target, generator=gen(), deterministic_fraction=0.0).backward()
+    assert m.smoothing_weight.grad is None or m.smoothing_weight.grad == 0
+    m.zero_grad()
+    m.loss(x, target, generator=gen(), deterministic_fraction=1.0).backward()
+    assert m.smoothing_weight.grad < 0  # smoothing the jitter lowers the error: the gate opens
+    opt = torch.optim.Adam([m.smoothing_weight], lr=1e-2)
+    for _ in range(30):
+        opt.zero_grad()
+        m.loss(x, target, generator=gen(), deterministic_fraction=1.0).backward()
+        opt.step()
+    assert 0.3 < SMOOTHING_GAIN * float(m.smoothing_weight.detach()) < 3.0  # the gate opened
+
+
+def test_the_gate_is_saved_and_loaded(tmp_path):
+    m = model()
+    with torch.no_grad():
+        m.smoothing_weight.fill_(0.7)
+    m.save(tmp_path / "m.safetensors")
+    back = MapDiffusion.load(tmp_path / "m.safetensors")
+    assert back.config.smoothing == LAM
+    assert float(back.smoothing_weight) == pytest.approx(0.7)
+
+
+def test_bad_smoothing_is_refused_by_name():
+    with pytest.raises(ValueError, match="smoothing"):
+        MapDiffusionConfig(smoothing=-1.0)
+    with pytest.raises(ValueError, match="smoothing"):
+        MapDiffusionConfig(smoothing=float("nan"))
+    with pytest.raises(ValueError, match="trust"):
+        MapDiffusionConfig(smoothing=1.0, trust=TrustConfig())
+    assert model(0.0).smoothing_weight is None
