@@ -79,8 +79,8 @@ from .qcnet_relations import (
     pt2pl_relation,
 )
 from .qcnet_stages import (
-    DETERMINISTIC_FRACTION,
     STAGES,
+    TRAINING_DEFAULTS,
     default_diffusion,
     fit_scales,
     host_scales,
@@ -89,7 +89,6 @@ from .qcnet_stages import (
 )
 
 __all__ = [
-    "DETERMINISTIC_FRACTION",
     "GT_KEYS",
     "GT_POINT_ORIENTATION",
     "GT_POINT_POSITION",
@@ -102,6 +101,7 @@ __all__ = [
     "STAGES",
     "QCNetMapDiffusion",
     "StageRows",
+    "TRAINING_DEFAULTS",
     "default_diffusion",
     "fit_scales",
     "host_scales",
@@ -372,8 +372,8 @@ class QCNetMapDiffusion(nn.Module):
         self,
         data: HeteroData,
         generator: torch.Generator | None = None,
-        tangent_weight: float = 0.0,
-        deterministic_fraction: float = DETERMINISTIC_FRACTION,
+        tangent_weight: float | None = None,
+        deterministic_fraction: float | None = None,
     ) -> torch.Tensor:
         """The summed diffusion loss (:meth:`MapDiffusion.loss`) of the active stages.
 
@@ -387,13 +387,12 @@ class QCNetMapDiffusion(nn.Module):
             generator: random source of the steps and noise.
             tangent_weight: :meth:`MapDiffusion.loss`'s tangent term, on the segments between
                 consecutive points of a row (pt2pl and cart; pl2pl's rows are single vectors,
-                so it adds nothing there). 1 is better than 0 for the default cart refiner on
-                every L2, Chamfer and heading number of the place-held-out validation
-                (docs/benchmarks.md); it is not validated on pt2pl's descriptors.
+                so it adds nothing there), for every stage; None: each stage's entry of
+                :data:`TRAINING_DEFAULTS`.
             deterministic_fraction: the share of graphs of a batch (each drawn independently) a
                 stage trains at the deterministic start its refinement begins from (step
-                ``t_trunc``, no noise; :meth:`MapDiffusion.loss`); the rest at a drawn step with
-                noise. See :data:`DETERMINISTIC_FRACTION`.
+                ``t_trunc``, no noise; :meth:`MapDiffusion.loss`), the rest at a drawn step with
+                noise, for every stage; None: each stage's entry of :data:`TRAINING_DEFAULTS`.
 
         Returns:
             A scalar tensor; 0, with a gradient path to every refiner parameter, when no stage
@@ -415,14 +414,19 @@ class QCNetMapDiffusion(nn.Module):
             valid = _rows_with_ground_truth(stage, data, relation.edge_index)
             if valid is not None:  # rows of online elements no ground truth matched are not trained
                 point_mask = point_mask & layout.gather(valid[:, None].to(online.dtype))[..., 0].bool()
+            defaults = TRAINING_DEFAULTS[stage]
             total = total + self.diffusion[stage].loss(
                 online,
                 target,
                 layout.element_mask,
                 point_mask,
                 generator=generator,
-                tangent_weight=tangent_weight,
-                deterministic_fraction=deterministic_fraction,
+                tangent_weight=defaults["tangent_weight"] if tangent_weight is None else tangent_weight,
+                deterministic_fraction=(
+                    defaults["deterministic_fraction"]
+                    if deterministic_fraction is None
+                    else deterministic_fraction
+                ),
             )
         return total
 
@@ -430,8 +434,8 @@ class QCNetMapDiffusion(nn.Module):
         self,
         data: HeteroData,
         generator: torch.Generator | None = None,
-        tangent_weight: float = 0.0,
-        deterministic_fraction: float = DETERMINISTIC_FRACTION,
+        tangent_weight: float | None = None,
+        deterministic_fraction: float | None = None,
     ) -> torch.Tensor:
         """Same as :meth:`diffusion_loss`."""
         return self.diffusion_loss(data, generator, tangent_weight, deterministic_fraction)

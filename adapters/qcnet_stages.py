@@ -54,7 +54,7 @@ from .qcnet_relations import (
 #: The stages, in the order they act on the map.
 STAGES = ("cart", "pt2pl", "pl2pl")
 
-_CONFIG_FIELDS = ("schedule", "t_trunc", "prediction", "loss_reduction")
+_CONFIG_FIELDS = ("schedule", "t_trunc", "prediction", "loss_reduction", "smoothing")
 _CODEC_FIELDS = ("distance_scale", "height_scale", "position_scale", "orientation")
 _DISTANCE_SCALES = {"pt2pl": 20.0, "pl2pl": 50.0}
 
@@ -74,13 +74,26 @@ DEFAULT_DENOISERS: dict[str, dict[str, object]] = {
     "pl2pl": {"kind": "transformer", "hidden_dim": 16, "depth": 1, "num_heads": 1},
 }
 
-DETERMINISTIC_FRACTION = 0.75
-"""The share of graphs :meth:`~mapdiffusion.adapters.qcnet.QCNetMapDiffusion.diffusion_loss` trains
-at the deterministic start (step ``t_trunc``, no noise), where refinement begins; the rest at a
-drawn step with noise. Chosen for the default cart refiner on the place-held-out validation
-(``benchmarks/map_place_validation.py``, docs/benchmarks.md): 0.75 is better than 0 (the paper's
-objective) and 0.5 on every L2, Chamfer and heading cell; at 0.95 and above the refiner no longer
-learns to remove per-point jitter."""
+CART_SMOOTHING = 1.0
+"""``MapDiffusionConfig.smoothing`` of the default cart refiner: the ``λ`` (m³) of its learned
+smoothing step, the strength the map benchmark tunes for the smoothing spline on its training
+maps. The step starts closed, so a fresh cart refiner is still the identity; training opens it
+(on the place-held-out validation it takes the small U-Net's heading error on a correct map from
+5.3° to about 2°, docs/benchmarks.md). Pass ``smoothing=0`` to build none."""
+
+TRAINING_DEFAULTS: dict[str, dict[str, float]] = {
+    "pt2pl": {"tangent_weight": 0.0, "deterministic_fraction": 0.5},
+    "cart": {"tangent_weight": 1.0, "deterministic_fraction": 0.75},
+    "pl2pl": {"tangent_weight": 0.0, "deterministic_fraction": 0.5},
+}
+"""How :meth:`~mapdiffusion.adapters.qcnet.QCNetMapDiffusion.diffusion_loss` trains each stage by
+default: ``MapDiffusion.loss``'s tangent term, and the share of graphs trained at the deterministic
+start (step ``t_trunc``, no noise) that refinement begins from. The cart pair was chosen on the
+map benchmark's place-held-out validation (``benchmarks/map_place_validation.py``,
+docs/benchmarks.md): with the tangent term, 0.75 beats 0 (the paper's objective) and 0.5 on every
+L2, Chamfer and heading cell, and at 0.95 and above the refiner no longer removes per-point
+jitter. Without the term 0.75 is worse than 0.5, and neither is validated on the polar
+descriptors, so pt2pl and pl2pl keep the library's 0.5 and no term."""
 
 
 def stage_codec(
@@ -246,7 +259,8 @@ def default_diffusion(
         data: a representative batch to fit the scales on (needs ``encoder``).
         **kw: codec options of :func:`stage_codec` (``distance_scale``, ``height_scale``,
             ``position_scale``, ``orientation``); :class:`~mapdiffusion.MapDiffusionConfig`
-            fields (``t_trunc``, ``prediction``, ``loss_reduction``, ``schedule``); the rest go
+            fields (``t_trunc``, ``prediction``, ``loss_reduction``, ``schedule``, ``smoothing``:
+            cart's default is :data:`CART_SMOOTHING`); the rest go
             to :class:`~mapdiffusion.denoisers.DenoiserConfig` (``hidden_dim``, ``depth``, ...),
             over the stage's :data:`DEFAULT_DENOISERS`.
 
@@ -284,7 +298,8 @@ def default_diffusion(
     if data is not None:
         codec_kw.update(fit_scales(data, encoder, (stage,))[stage])
     codec_kw.update({k: kw.pop(k) for k in _CODEC_FIELDS if k in kw})
-    config_kw = {k: kw.pop(k) for k in _CONFIG_FIELDS if k in kw}
+    config_kw = {"smoothing": CART_SMOOTHING if stage == "cart" else 0.0}
+    config_kw.update({k: kw.pop(k) for k in _CONFIG_FIELDS if k in kw})
     codec = stage_codec(stage, input_dim, **codec_kw)
     denoiser_kw = {**DEFAULT_DENOISERS[stage], **kw}
     if core is not None:

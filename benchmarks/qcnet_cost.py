@@ -60,7 +60,7 @@ import torch
 from torch_geometric.data import Batch, HeteroData
 
 from mapdiffusion.adapters.qcnet import STAGES, default_diffusion, with_ground_truth, wrap_map_encoder
-from mapdiffusion.adapters.qcnet_stages import DEFAULT_DENOISERS, DETERMINISTIC_FRACTION
+from mapdiffusion.adapters.qcnet_stages import CART_SMOOTHING, DEFAULT_DENOISERS, TRAINING_DEFAULTS
 from mapdiffusion.denoisers import transformer
 from mapdiffusion.models import QCNetMapEncoder
 from mapdiffusion.models.map_heterodata import map_to_heterodata
@@ -403,20 +403,29 @@ def run_cost(args, maps: list[tuple[str, HeteroData]]) -> dict:
 
 _OLD = OLD_DEFAULTS["cart"]
 _NEW = DEFAULT_DENOISERS["cart"]
+_START = TRAINING_DEFAULTS["cart"]["deterministic_fraction"]
 MAP_REFINERS = {
-    "old": (_OLD["core"], _OLD["hidden_dim"], _OLD["depth"], 0.0, None),
-    "new": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"], 0.0, None),
-    "new+tangent": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"], 1.0, None),
-    "new+start": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"], 0.0, DETERMINISTIC_FRACTION),
-    "new+tangent+start": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"], 1.0, DETERMINISTIC_FRACTION),
+    "old": (_OLD["core"], _OLD["hidden_dim"], _OLD["depth"], 0.0, None, 0.0),
+    "new": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"], 0.0, None, 0.0),
+    "new+tangent": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"], 1.0, None, 0.0),
+    "new+start": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"], 0.0, _START, 0.0),
+    "new+tangent+start": (_NEW["kind"], _NEW["hidden_dim"], _NEW["depth"], 1.0, _START, 0.0),
+    "default": (
+        _NEW["kind"],
+        _NEW["hidden_dim"],
+        _NEW["depth"],
+        TRAINING_DEFAULTS["cart"]["tangent_weight"],
+        _START,
+        CART_SMOOTHING,
+    ),
 }
 """The map benchmark's refiner (``mapdiffusion.bench.map_bench``: Cartesian codec, 4 heads) as the
-cart stage's old and new default denoiser, the new one trained with the tangent term of
-``MapDiffusion.loss`` (``QCNetMapDiffusion.diffusion_loss(tangent_weight=1)``), and both trained
-with the adapter's share of deterministic starts (:data:`DETERMINISTIC_FRACTION`) instead of
-bench-map's (``new+start`` is what ``diffusion_loss`` trains by default): (core, hidden, depth,
-tangent_weight, deterministic_fraction or None for ``BenchConfig``'s). ``--map-refiners`` picks
-some."""
+cart stage's old and new default denoiser, trained and built as named: ``+tangent`` with the
+tangent term of ``MapDiffusion.loss`` (weight 1), ``+start`` with the cart stage's share of
+deterministic starts (:data:`TRAINING_DEFAULTS`) instead of bench-map's 0.5; ``default`` is the
+cart refiner as the adapter now builds and trains it: ``+tangent+start`` with the learned
+smoothing step (:data:`CART_SMOOTHING`). (core, hidden, depth, tangent_weight,
+deterministic_fraction or None for ``BenchConfig``'s, smoothing). ``--map-refiners`` picks some."""
 
 PREDICT_COLUMNS = ("minADE", "minFDE", "MR")
 
@@ -474,8 +483,8 @@ def run_map_quality(
     results = {name: {"method": MAP_REFINERS[name][0], "runs": {}, "seconds": 0.0} for name in names}
     for seed in seeds:  # seeds outermost: a run stopped early still holds paired seeds
         for name in names:
-            core, hidden, depth, tangent, start = MAP_REFINERS[name]
-            method = LearnedMethod(core, core, tangent_weight=tangent)
+            core, hidden, depth, tangent, start, smoothing = MAP_REFINERS[name]
+            method = LearnedMethod(core, core, tangent_weight=tangent, smoothing=smoothing)
             base = mb.BenchConfig.quick() if quick else mb.BenchConfig()
             cfg = replace(base, methods=(method,), hidden_dim=hidden, depth=depth, seed=seed)
             if start is not None:
@@ -491,7 +500,7 @@ def run_map_quality(
             results[name]["seconds"] += seconds
             print(
                 f"  bench-map, {name} ({core}, hidden {hidden}, depth {depth}, tangent {tangent:g}, "
-                f"deterministic starts {cfg.deterministic_fraction:g}), seed {seed}: "
+                f"deterministic starts {cfg.deterministic_fraction:g}, smoothing {smoothing:g}), seed {seed}: "
                 + ("read from its folder" if reused else f"{seconds:.0f} s"),
                 flush=True,
             )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from mapdiffusion import samplers, sparse
@@ -18,6 +19,7 @@ from mapdiffusion._validation import (
 )
 from mapdiffusion.config import MapDiffusionConfig
 from mapdiffusion.denoisers import build_denoiser
+from mapdiffusion.denoisers.layers import valid_reach
 from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_REFINED, TrustHead, smooth_linear, smoothed
 from mapdiffusion.outputs import LossDraws, RefineOutput, SampleOutput
 from mapdiffusion.schedules import NoiseSchedule, Prediction, Truncation, from_x0
@@ -26,6 +28,11 @@ SMOOTHING_GAIN = 16.0
 """The smoothing step's gate is ``SMOOTHING_GAIN·w`` for its parameter ``w``: an optimiser's step on
 ``w`` (about the learning rate, for Adam) moves the gate 16 times as far, so the one number opens
 within the few hundred steps of a benchmark run as well as over a host's long training."""
+
+SMOOTHING_BUCKETS = (16, 32, 64, 128)
+"""The smoothing step solves the spline densely, ``O(P³)`` per element, so rows are solved in
+buckets by how far their points reach, and elements reaching past the last bucket (a few long
+boundaries of a whole Argoverse 2 log map, of up to 823 points) are returned unsmoothed."""
 
 
 class MapDiffusion(nn.Module):
@@ -142,8 +149,18 @@ class MapDiffusion(nn.Module):
         """``z + g·(S_λ(z) - z)`` on the linear channels (``MapDiffusionConfig.smoothing``)."""
         if self.smoothing_weight is None:
             return z
-        smooth = smooth_linear(z, point_mask, self.config.smoothing, "length", self.codec.scale)
-        return z + (SMOOTHING_GAIN * self.smoothing_weight).to(z.dtype) * (smooth - z)
+        reach, count = valid_reach(point_mask), point_mask.sum(-1)
+        delta, low = torch.zeros_like(z), 2
+        for high in SMOOTHING_BUCKETS:  # rows by length: each bucket's dense solve is its own size
+            rows = (reach > low) & (reach <= high) & (count >= 3)
+            low = high
+            if not bool(rows.any()):
+                continue
+            length = int(reach[rows].max())
+            part, mask = z[rows][:, None, :length], point_mask[rows][:, None, :length]
+            smooth = smooth_linear(part, mask, self.config.smoothing, "length", self.codec.scale)
+            delta[rows] = F.pad((smooth - part)[:, 0], (0, 0, 0, z.shape[-2] - length))
+        return z + (SMOOTHING_GAIN * self.smoothing_weight).to(z.dtype) * delta
 
     def _x0_from(self, x_scaled, raw, t, ab):
         if self.prediction is Prediction.X0:

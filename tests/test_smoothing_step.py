@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from mapdiffusion import DenoiserConfig, MapDiffusion, MapDiffusionConfig, TrustConfig
-from mapdiffusion.diffusion import SMOOTHING_GAIN
+from mapdiffusion.diffusion import SMOOTHING_BUCKETS, SMOOTHING_GAIN
 from mapdiffusion.smoothing import length_lambda, whittaker_smooth
 
 LAM = 2.0
@@ -102,3 +102,24 @@ def test_bad_smoothing_is_refused_by_name():
     with pytest.raises(ValueError, match="trust"):
         MapDiffusionConfig(smoothing=1.0, trust=TrustConfig())
     assert model(0.0).smoothing_weight is None
+
+
+def test_rows_are_smoothed_in_length_buckets_and_the_longest_are_left_alone():
+    """Each row smoothed alone, whatever the lengths beside it; past the last bucket, unchanged."""
+    lengths = (10, 40, 100, SMOOTHING_BUCKETS[-1] + 20)
+    p = max(lengths)
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(1, len(lengths), p, 2, generator=g, dtype=torch.float64).cumsum(-2)
+    mask = torch.zeros(1, len(lengths), p, dtype=torch.bool)
+    for i, n in enumerate(lengths):
+        mask[0, i, :n] = True
+    m = model()
+    with torch.no_grad():
+        m.smoothing_weight.fill_(1 / SMOOTHING_GAIN)
+        out = m.refine(x, point_mask=mask).refined
+    for i, n in enumerate(lengths[:-1]):
+        row, row_mask = x[:, i : i + 1, :n], mask[:, i : i + 1, :n]
+        expected = whittaker_smooth(row, row_mask, length_lambda(row, row_mask, LAM))
+        torch.testing.assert_close(out[:, i : i + 1, :n], expected)
+        assert not torch.equal(out[:, i, :n], x[:, i, :n])
+    assert torch.equal(out[0, -1], x[0, -1])

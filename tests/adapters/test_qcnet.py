@@ -17,9 +17,9 @@ import torch
 from torch_geometric.data import Batch
 
 from mapdiffusion.adapters.qcnet import (
-    DETERMINISTIC_FRACTION,
     GT_KEYS,
     STAGES,
+    TRAINING_DEFAULTS,
     QCNetMapDiffusion,
     default_diffusion,
     fit_scales,
@@ -218,8 +218,8 @@ def test_the_tangent_term_reaches_the_point_stages_only():
 
 def test_the_deterministic_fraction_trains_at_the_start_refinement_begins_from():
     """At fraction 1 every stage trains at ``t_trunc`` without noise, so the loss does not depend
-    on the generator; at 0 it does; the default is :data:`DETERMINISTIC_FRACTION`; a fraction
-    outside [0, 1] is refused by name."""
+    on the generator; at 0 it does; by default each stage trains as :data:`TRAINING_DEFAULTS`
+    says; a fraction outside [0, 1] is refused by name."""
     encoder = make_encoder()
     data, _ = make_batch()
     handle = perturb(wrap_map_encoder(encoder, refiners(STAGES, 2), stages=STAGES))
@@ -233,8 +233,9 @@ def test_the_deterministic_fraction_trains_at_the_start_refinement_begins_from()
         assert not torch.equal(loss(0, deterministic_fraction=0.0), loss(1, deterministic_fraction=0.0)), (
             stage
         )
-        assert torch.equal(loss(3), loss(3, deterministic_fraction=DETERMINISTIC_FRACTION)), stage
+        assert torch.equal(loss(3), loss(3, **TRAINING_DEFAULTS[stage])), stage
         one.remove()
+    assert TRAINING_DEFAULTS["cart"] != TRAINING_DEFAULTS["pt2pl"]  # so the check above tells them apart
     with pytest.raises(ValueError, match="deterministic_fraction"):
         handle.diffusion_loss(data, deterministic_fraction=1.5)
     handle.remove()

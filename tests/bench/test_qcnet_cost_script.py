@@ -63,9 +63,9 @@ def test_the_table_gives_seed_means_and_the_distance_in_seed_spreads(qcnet_cost)
 def test_each_refiner_trains_with_its_own_tangent_weight_and_share_of_deterministic_starts(
     qcnet_cost, tmp_path, monkeypatch
 ):
-    """``new+tangent+start`` is trained as the adapter's ``diffusion_loss`` trains by default;
-    the others keep bench-map's share."""
-    from mapdiffusion.adapters.qcnet_stages import DETERMINISTIC_FRACTION
+    """``+start`` refiners train with the adapter's share of deterministic starts, ``default`` also
+    has the cart default's smoothing step; the others keep bench-map's share and no step."""
+    from mapdiffusion.adapters.qcnet_stages import CART_SMOOTHING, TRAINING_DEFAULTS
 
     seen = {}
 
@@ -75,11 +75,23 @@ def test_each_refiner_trains_with_its_own_tangent_weight_and_share_of_determinis
         return {"rows": []}
 
     monkeypatch.setattr(mb, "run", run)
-    qcnet_cost.run_map_quality(tmp_path, tmp_path, seeds=(0,), names=("new", "new+tangent+start"))
-    assert set(seen) == {"old_seed0", "new_seed0", "new+tangent+start_seed0"}
+    names = ("new", "new+tangent+start", "default")
+    qcnet_cost.run_map_quality(tmp_path, tmp_path, seeds=(0,), names=names)
+    assert set(seen) == {"old_seed0", "new_seed0", "new+tangent+start_seed0", "default_seed0"}
+    cart = TRAINING_DEFAULTS["cart"]
     start = seen["new+tangent+start_seed0"]
-    assert start.deterministic_fraction == DETERMINISTIC_FRACTION
-    assert start.methods[0].tangent_weight == 1.0
+    assert (
+        start.deterministic_fraction
+        == cart["deterministic_fraction"]
+        != mb.BenchConfig().deterministic_fraction
+    )
+    assert (start.methods[0].tangent_weight, start.methods[0].smoothing) == (1.0, 0.0)
+    default = seen["default_seed0"]
+    assert default.deterministic_fraction == cart["deterministic_fraction"]
+    assert (default.methods[0].tangent_weight, default.methods[0].smoothing) == (
+        cart["tangent_weight"],
+        CART_SMOOTHING,
+    )
     for name in ("old_seed0", "new_seed0"):
         assert seen[name].deterministic_fraction == mb.BenchConfig().deterministic_fraction
-        assert seen[name].methods[0].tangent_weight == 0.0
+        assert (seen[name].methods[0].tangent_weight, seen[name].methods[0].smoothing) == (0.0, 0.0)
