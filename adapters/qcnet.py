@@ -430,15 +430,9 @@ class QCNetMapDiffusion(nn.Module):
             )
         return total
 
-    def forward(
-        self,
-        data: HeteroData,
-        generator: torch.Generator | None = None,
-        tangent_weight: float | None = None,
-        deterministic_fraction: float | None = None,
-    ) -> torch.Tensor:
+    def forward(self, data: HeteroData, *args, **kwargs) -> torch.Tensor:
         """Same as :meth:`diffusion_loss`."""
-        return self.diffusion_loss(data, generator, tangent_weight, deterministic_fraction)
+        return self.diffusion_loss(data, *args, **kwargs)
 
     def stage_rows(self, data: HeteroData, stage: str) -> StageRows:
         """One stage's online rows, their refinement and (when stored) their ground truth.
