@@ -54,6 +54,11 @@ class RefineProgram(nn.Module):
         super().__init__()
         if not isinstance(model, MapDiffusion):
             raise TypeError(f"model must be a MapDiffusion, got {type(model).__name__}")
+        if model.smoothing_weight is not None:  # its length buckets branch on the masks' values
+            raise ValueError(
+                "model has MapDiffusionConfig.smoothing > 0 (a learned smoothing step); the exported "
+                "program does not cover it yet: refine such a model with model.refine"
+            )
         self.model = model
         grid = [int(t) for t in model.truncation.inference_timesteps(num_steps)]
         self.num_steps, self.steps = num_steps, grid[:-1]

@@ -123,3 +123,10 @@ def test_rows_are_smoothed_in_length_buckets_and_the_longest_are_left_alone():
         torch.testing.assert_close(out[:, i : i + 1, :n], expected)
         assert not torch.equal(out[:, i, :n], x[:, i, :n])
     assert torch.equal(out[0, -1], x[0, -1])
+
+
+def test_the_export_refuses_a_model_with_the_step():
+    from mapdiffusion.export import RefineProgram
+
+    with pytest.raises(ValueError, match="smoothing"):
+        RefineProgram(model())
