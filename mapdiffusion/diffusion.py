@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from mapdiffusion import samplers, sparse
@@ -19,8 +18,7 @@ from mapdiffusion._validation import (
 )
 from mapdiffusion.config import MapDiffusionConfig
 from mapdiffusion.denoisers import build_denoiser
-from mapdiffusion.denoisers.layers import valid_reach
-from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_REFINED, TrustHead, smooth_linear, smoothed
+from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_REFINED, TrustHead, smoothed
 from mapdiffusion.outputs import LossDraws, RefineOutput, SampleOutput
 from mapdiffusion.schedules import NoiseSchedule, Prediction, Truncation, from_x0
 
@@ -28,11 +26,6 @@ SMOOTHING_GAIN = 16.0
 """The smoothing step's gate is ``SMOOTHING_GAIN·w`` for its parameter ``w``: an optimiser's step on
 ``w`` (about the learning rate, for Adam) moves the gate 16 times as far, so the one number opens
 within the few hundred steps of a benchmark run as well as over a host's long training."""
-
-SMOOTHING_BUCKETS = (16, 32, 64, 128)
-"""The smoothing step solves the spline densely, ``O(P³)`` per element, so rows are solved in
-buckets by how far their points reach, and elements reaching past the last bucket (a few long
-boundaries of a whole Argoverse 2 log map, of up to 823 points) are returned unsmoothed."""
 
 
 class MapDiffusion(nn.Module):
@@ -145,22 +138,22 @@ class MapDiffusion(nn.Module):
         )
         return self._x0_from(x_scaled, raw, t, ab)
 
+    def smoothing_step_valid(self, values: torch.Tensor, slot: torch.Tensor, shape: tuple) -> torch.Tensor:
+        """``z + g·(S_λ(z) - z)`` (``MapDiffusionConfig.smoothing``) on the valid points of a
+        ``(B, N, P)`` map: ``values`` ``(V, D)`` at the flat ``slot`` ``(V,)`` of each."""
+        if self.smoothing_weight is None:
+            return values
+        lam, scale = self.config.smoothing, self.codec.scale
+        delta = sparse.smoothing_delta(values, slot, tuple(shape), lam, scale)
+        return values + (SMOOTHING_GAIN * self.smoothing_weight).to(values.dtype) * delta
+
     def _smoothing_step(self, z: torch.Tensor, point_mask: torch.Tensor) -> torch.Tensor:
-        """``z + g·(S_λ(z) - z)`` on the linear channels (``MapDiffusionConfig.smoothing``)."""
+        """:meth:`smoothing_step_valid` on a padded ``z`` ``(B, N, P, D)``; padded slots as given."""
         if self.smoothing_weight is None:
             return z
-        reach, count = valid_reach(point_mask), point_mask.sum(-1)
-        delta, low = torch.zeros_like(z), 2
-        for high in SMOOTHING_BUCKETS:  # rows by length: each bucket's dense solve is its own size
-            rows = (reach > low) & (reach <= high) & (count >= 3)
-            low = high
-            if not bool(rows.any()):
-                continue
-            length = int(reach[rows].max())
-            part, mask = z[rows][:, None, :length], point_mask[rows][:, None, :length]
-            smooth = smooth_linear(part, mask, self.config.smoothing, "length", self.codec.scale)
-            delta[rows] = F.pad((smooth - part)[:, 0], (0, 0, 0, z.shape[-2] - length))
-        return z + (SMOOTHING_GAIN * self.smoothing_weight).to(z.dtype) * delta
+        flat, slot = z.reshape(-1, z.size(-1)), point_mask.reshape(-1).nonzero().squeeze(1)
+        moved = self.smoothing_step_valid(flat[slot], slot, point_mask.shape) - flat[slot]
+        return z + torch.zeros_like(flat).index_copy(0, slot, moved).view_as(z)
 
     def _x0_from(self, x_scaled, raw, t, ab):
         if self.prediction is Prediction.X0:
@@ -455,12 +448,6 @@ class MapDiffusion(nn.Module):
             refined, timesteps = sparse.refine_valid_points(
                 self, online, x, masks, num_steps, start, generator
             )
-            if self.smoothing_weight is not None:
-                valid = point_mask[..., None]
-                r = torch.where(valid, refined, 0.0)
-                z_r = self.codec.encode(r)
-                r = self.codec.apply_refinement(r, z_r, self._smoothing_step(z_r, point_mask))
-                refined = torch.where(valid, r, online)
             return RefineOutput(refined, timesteps)
         z = self.codec.encode(x)
         x_start = z

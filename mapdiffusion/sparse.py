@@ -13,9 +13,15 @@ from __future__ import annotations
 import torch
 
 from mapdiffusion import samplers
+from mapdiffusion.denoisers.trust import smooth_linear
 
 SPARSE_FILL = 0.25
 """A map whose valid points fill less than this share of its padded slots is refined here."""
+
+SMOOTHING_BUCKETS = (16, 32, 64, 128)
+"""The learned smoothing step solves the spline densely, ``O(P³)`` per element, so rows are solved
+in buckets by how far their points reach, and elements reaching past the last bucket (a few long
+boundaries of a whole Argoverse 2 log map, of up to 823 points) are returned unsmoothed."""
 
 
 def is_sparse(point_mask: torch.Tensor) -> bool:
@@ -56,5 +62,50 @@ def refine_valid_points(model, online, x, masks, num_steps: int, start: str, gen
 
     grid = model.truncation.inference_timesteps(num_steps)
     out = samplers.ddim(denoise, x_start, grid, model.schedule)
-    refined = model.codec.apply_refinement(x_valid, z, out.sample)
+    latent = model.smoothing_step_valid(out.sample, slot, (b, n, p))
+    refined = model.codec.apply_refinement(x_valid, z, latent)
     return online.reshape(-1, d).index_copy(0, slot, refined).view(online.shape), out.timesteps
+
+
+def smoothing_delta(
+    values: torch.Tensor,
+    slot: torch.Tensor,
+    shape: tuple[int, int, int],
+    lam: float,
+    scale: tuple[float, ...],
+) -> torch.Tensor:
+    """``S_λ(z) - z`` of the learned smoothing step on the valid points of a padded map, each row
+    solved in the smallest of :data:`SMOOTHING_BUCKETS` its points reach into; zero for rows of
+    fewer than three points or reaching past the last bucket.
+
+    Args:
+        values: the valid points' latent values, in the order of ``slot``.
+        slot: each valid point's flat index into ``B * N * P``, increasing.
+        shape: ``(B, N, P)`` of the padded map.
+        lam, scale: :func:`~mapdiffusion.denoisers.trust.smooth_linear`'s strength per length
+            cubed and the codec's physical unit per latent unit of its linear channels.
+
+    Shapes:
+        values ``(V, D)``, slot ``(V,)`` → ``(V, D)``.
+    """
+    b, n, p = shape
+    element, position = slot // p, slot % p
+    reach = torch.zeros(b * n, dtype=torch.long, device=slot.device)
+    reach = reach.scatter_reduce(0, element, position + 1, "amax")
+    count = torch.bincount(element, minlength=b * n)
+    delta, low = torch.zeros_like(values), 2
+    for high in SMOOTHING_BUCKETS:  # each bucket's dense solve is its own size
+        rows = (reach > low) & (reach <= high) & (count >= 3)
+        low = high
+        if not bool(rows.any()):
+            continue
+        length, num_rows = int(reach[rows].max()), int(rows.sum())
+        rank = torch.cumsum(rows, 0) - 1
+        take = rows[element].nonzero().squeeze(1)
+        where = rank[element[take]] * length + position[take]
+        part = values.new_zeros(num_rows * length, values.size(-1)).index_copy(0, where, values[take])
+        mask = torch.zeros(num_rows * length, dtype=torch.bool, device=slot.device).index_fill(0, where, True)
+        part, mask = part.view(num_rows, 1, length, -1), mask.view(num_rows, 1, length)
+        smooth = smooth_linear(part, mask, lam, "length", scale)
+        delta = delta.index_copy(0, take, (smooth - part).reshape(num_rows * length, -1)[where])
+    return delta

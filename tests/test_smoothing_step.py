@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from mapdiffusion import DenoiserConfig, MapDiffusion, MapDiffusionConfig, TrustConfig
-from mapdiffusion.diffusion import SMOOTHING_BUCKETS, SMOOTHING_GAIN
+from mapdiffusion.diffusion import SMOOTHING_GAIN
+from mapdiffusion.sparse import SMOOTHING_BUCKETS
 from mapdiffusion.smoothing import length_lambda, whittaker_smooth
 
 LAM = 2.0

@@ -154,7 +154,11 @@ def test_one_key_attention_equals_the_softmax_over_it(kv_dim):
 
 @pytest.mark.parametrize("start", ["deterministic", "noised"])
 @pytest.mark.parametrize("num_steps", [1, 3])
-def test_a_sparse_map_is_refined_on_its_valid_points_with_the_same_numbers(monkeypatch, start, num_steps):
+@pytest.mark.parametrize("smoothing", [0.0, 2.0])
+def test_a_sparse_map_is_refined_on_its_valid_points_with_the_same_numbers(
+    monkeypatch, start, num_steps, smoothing
+):
+    """The same numbers, bit for bit, with and without the learned smoothing step (gate open)."""
     from mapdiffusion import MapDiffusion, MapDiffusionConfig, polar
     from mapdiffusion import sparse as md
 
@@ -164,6 +168,7 @@ def test_a_sparse_map_is_refined_on_its_valid_points_with_the_same_numbers(monke
             codec=polar(20.0),
             denoiser=DenoiserConfig(kind="unet1d", hidden_dim=16, num_heads=2),
             t_trunc=8,
+            smoothing=smoothing,
         )
     )
     with torch.no_grad():
