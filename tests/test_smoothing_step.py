@@ -9,8 +9,8 @@ import torch
 
 from mapdiffusion import DenoiserConfig, MapDiffusion, MapDiffusionConfig, TrustConfig
 from mapdiffusion.diffusion import SMOOTHING_GAIN
-from mapdiffusion.sparse import SMOOTHING_BUCKETS
 from mapdiffusion.smoothing import length_lambda, whittaker_smooth
+from mapdiffusion.sparse import SMOOTHING_BUCKETS
 
 LAM = 2.0
 
