@@ -315,21 +315,23 @@ def _mark(value: float, limit: float | None) -> str:
 def cost_table(rows: list[dict]) -> str:
     lines = [
         "| threads | map | refiners | stages | eval × | train × | train+diff × | diff adds × | eval ms | train+diff ms "
-        "| eval × (fastest) | diff adds × (fastest) |",
-        "|---:|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| eval × (fastest) | train × (fastest) | diff adds × (fastest) |",
+        "|---:|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         if r["config"] == "bare":
             lines.append(
                 f"| {r['threads']} | {r['map']} | bare encoder | - | 1 | 1 | | | {r['eval_ms']:.0f} | "
-                f"{r['train_ms']:.0f} (train) | | |"
+                f"{r['train_ms']:.0f} (train) | | | |"
             )
             continue
+        target = TARGETS[r["stages"]]
         lines.append(
             f"| {r['threads']} | {r['map']} | {r['config']} | {r['stages']} | "
-            f"{_mark(r['eval_x'], TARGETS[r['stages']])} | {r['train_x']:.2f} | {r['train_diff_x']:.2f} | "
+            f"{_mark(r['eval_x'], target)} | {_mark(r['train_x'], target)} | {r['train_diff_x']:.2f} | "
             f"{_mark(r['diff_adds_x'], DIFFUSION_TARGET)} | {r['eval_ms']:.0f} | {r['train_diff_ms']:.0f} | "
-            f"{_mark(r['eval_min_x'], TARGETS[r['stages']])} | {_mark(r['diff_adds_min_x'], DIFFUSION_TARGET)} |"
+            f"{_mark(r['eval_min_x'], target)} | {_mark(r['train_min_x'], target)} | "
+            f"{_mark(r['diff_adds_min_x'], DIFFUSION_TARGET)} |"
         )
     return "\n".join(lines)
 
@@ -392,7 +394,7 @@ def run_cost(args, maps: list[tuple[str, HeteroData]]) -> dict:
     print(
         f"\nmedian over {repeats} repeats of back-to-back ratios; load average before {info['load_average_before'][0]:.2f}, "
         f"after {info['load_average_after'][0]:.2f}; ✗: above issue 15's target "
-        f"(eval: pt2pl, cart {TARGETS['pt2pl']}, pl2pl {TARGETS['pl2pl']}, all {TARGETS['all']}; "
+        f"(eval and train: pt2pl, cart {TARGETS['pt2pl']}, pl2pl {TARGETS['pl2pl']}, all {TARGETS['all']}; "
         f"diff adds {DIFFUSION_TARGET})\n"
     )
     print(cost_table(rows))

@@ -95,3 +95,19 @@ def test_each_refiner_trains_with_its_own_tangent_weight_and_share_of_determinis
     for name in ("old_seed0", "new_seed0"):
         assert seen[name].deterministic_fraction == mb.BenchConfig().deterministic_fraction
         assert (seen[name].methods[0].tangent_weight, seen[name].methods[0].smoothing) == (0.0, 0.0)
+
+
+def test_the_cost_table_marks_eval_and_train_against_the_stage_target(qcnet_cost):
+    def row(stages, eval_x, train_x):
+        return dict(
+            map="m", threads=2, config="new", stages=stages, eval_ms=1.0, train_diff_ms=1.0,
+            eval_x=eval_x, train_x=train_x, train_diff_x=1.0, diff_adds_x=1.0,
+            eval_min_x=eval_x, train_min_x=train_x, diff_adds_min_x=1.0,
+        )  # fmt: skip
+
+    target = qcnet_cost.TARGETS["cart"]
+    lines = qcnet_cost.cost_table([row("cart", target - 0.01, target + 0.01), row("all", 1.2, 1.2)])
+    cart, whole = (line.split(" | ") for line in lines.splitlines()[2:])
+    assert "✗" not in cart[4] and "✗" in cart[5]  # eval ×, train ×
+    assert "✗" not in cart[10] and "✗" in cart[11]  # their fastest
+    assert "✗" not in " ".join(whole)  # under the all-stage target
