@@ -143,17 +143,19 @@ class MapDiffusion(nn.Module):
         ``(B, N, P)`` map: ``values`` ``(V, D)`` at the flat ``slot`` ``(V,)`` of each."""
         if self.smoothing_weight is None:
             return values
-        lam, scale = self.config.smoothing, self.codec.scale
-        delta = sparse.smoothing_delta(values, slot, tuple(shape), lam, scale)
-        return values + (SMOOTHING_GAIN * self.smoothing_weight).to(values.dtype) * delta
+        return values + self._smoothing_move(values, slot, shape)
+
+    def _smoothing_move(self, values: torch.Tensor, slot: torch.Tensor, shape: tuple) -> torch.Tensor:
+        delta = sparse.smoothing_delta(values, slot, tuple(shape), self.config.smoothing, self.codec.scale)
+        return (SMOOTHING_GAIN * self.smoothing_weight).to(values.dtype) * delta
 
     def _smoothing_step(self, z: torch.Tensor, point_mask: torch.Tensor) -> torch.Tensor:
         """:meth:`smoothing_step_valid` on a padded ``z`` ``(B, N, P, D)``; padded slots as given."""
         if self.smoothing_weight is None:
             return z
         flat, slot = z.reshape(-1, z.size(-1)), point_mask.reshape(-1).nonzero().squeeze(1)
-        moved = self.smoothing_step_valid(flat[slot], slot, point_mask.shape) - flat[slot]
-        return z + torch.zeros_like(flat).index_copy(0, slot, moved).view_as(z)
+        move = self._smoothing_move(flat[slot], slot, point_mask.shape)
+        return z + torch.zeros_like(flat).index_copy(0, slot, move).view_as(z)
 
     def _x0_from(self, x_scaled, raw, t, ab):
         if self.prediction is Prediction.X0:
