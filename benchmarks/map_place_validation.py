@@ -28,8 +28,8 @@ from mapdiffusion.bench.map_bench import BenchConfig, choose_t_trunc
 from mapdiffusion.bench.map_data import build_patch_set, simulate, training_draws
 from mapdiffusion.bench.map_report import coverage, score, spearman
 from mapdiffusion.data import discover_scenes, split_scenes
+from mapdiffusion.denoisers.trust import smooth_linear
 from mapdiffusion.evaluation.baselines import Baseline, apply_baseline, tune_baseline
-from mapdiffusion.smoothing import length_lambda, whittaker_smooth
 
 CONDITIONS = (
     (1.0, "all"),
@@ -70,7 +70,7 @@ def post_smoothed(refined: np.ndarray, valid: np.ndarray, lam: float) -> np.ndar
     valid element (``valid`` ``(B, N)``), as the trust head's smoothing candidates are made."""
     x = torch.as_tensor(refined, dtype=torch.float64)
     pm = torch.as_tensor(valid)[..., None].expand(x.shape[:3])
-    return whittaker_smooth(x, pm, length_lambda(x, pm, lam)).numpy().astype(refined.dtype)
+    return smooth_linear(x, pm, lam, "length", (1.0, 1.0)).numpy().astype(refined.dtype)
 
 
 def main() -> None:

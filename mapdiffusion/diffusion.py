@@ -259,9 +259,8 @@ class MapDiffusion(nn.Module):
             start = torch.ones(b, dtype=torch.bool, device=x.device)
         ctx = self._context(context_polylines, context_mask, b)
         x0_hat = self._x0_hat(x_scaled, t, element_mask, point_mask, cond, cond_mask, element_class, *ctx)
-        if self.smoothing_weight is not None and start is not None:  # refine's step after x̂_0
-            smooth = self._smoothing_step(x0_hat, point_mask)
-            x0_hat = torch.where(start.view(b, *([1] * (x0_hat.dim() - 1))), smooth, x0_hat)
+        if self.smoothing_weight is not None and start is not None:  # refine's step, on its rows
+            x0_hat = self._smoothing_step(x0_hat, point_mask & start.view(b, 1, 1))
         ab = self.schedule.alpha_bar(t, like=z_online)
         x_t = ab.sqrt() * x_scaled
         pred = from_x0(x0_hat, x_t, ab, self.prediction)

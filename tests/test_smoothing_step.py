@@ -85,6 +85,29 @@ def test_the_gate_trains_on_the_deterministic_start_rows_only():
     assert 0.3 < SMOOTHING_GAIN * float(m.smoothing_weight.detach()) < 3.0  # the gate opened
 
 
+def test_in_a_mixed_batch_only_the_deterministic_start_rows_take_the_step():
+    """With the sum reduction a batch's loss is the mean of its scenes' losses, so the gate's
+    gradient from a batch whose second scene is noised is half the first scene's own."""
+    from mapdiffusion.outputs import LossDraws
+
+    x = jittered(b=2)
+    target = whittaker_smooth(x, torch.ones(x.shape[:3], dtype=torch.bool), 50.0)
+    m = model(loss_reduction="sum")
+    with torch.no_grad():
+        m.smoothing_weight.fill_(0.5 / SMOOTHING_GAIN)
+    drawn = m.draw_loss(x.shape, torch.Generator().manual_seed(0), dtype=x.dtype)
+    draws = LossDraws(drawn.t, drawn.eps, torch.tensor([True, False]))
+
+    def gate_gradient(rows) -> torch.Tensor:
+        m.zero_grad()
+        m.loss(x[rows], target[rows], draws=draws.rows(rows)).backward()
+        return m.smoothing_weight.grad.clone()
+
+    first, second, both = gate_gradient([0]), gate_gradient([1]), gate_gradient([0, 1])
+    assert first != 0 and second == 0
+    torch.testing.assert_close(both, first / 2)
+
+
 def test_the_gate_is_saved_and_loaded(tmp_path):
     m = model()
     with torch.no_grad():
