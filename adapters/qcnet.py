@@ -250,10 +250,11 @@ class QCNetMapDiffusion(nn.Module):
     def refine_rows(self, stage: str, rows: torch.Tensor, layout: PaddedLayout) -> torch.Tensor:
         """Refine one stage's flat rows through a padded layout with the stage's refiner.
 
-        The hooks call this; it is public for hosts that build their rows another way. Rows are
-        gathered into the layout (exact copies), refined with ``num_steps`` / ``start`` /
-        ``generator``, and scattered back; with a freshly built refiner the result equals
-        ``rows`` bit for bit, and the autograd graph is kept.
+        The hooks call this; it is public for hosts that build their rows another way. The rows
+        are refined as the valid points of the layout with ``num_steps`` / ``start`` /
+        ``generator`` (:meth:`~mapdiffusion.MapDiffusion.refine_points`: ``refine``'s numbers,
+        with the padded map built only for a dense layout or a trust head); with a freshly built
+        refiner the result equals ``rows`` bit for bit, and the autograd graph is kept.
 
         Args:
             stage: an active stage.
@@ -269,29 +270,30 @@ class QCNetMapDiffusion(nn.Module):
         """
         if stage not in self.stages:
             raise ValueError(f"stage must be one of the active stages {self.stages}, got {stage!r}")
+        if rows.dim() != 2 or rows.size(0) != layout.num_rows:
+            raise ValueError(f"rows must have shape (E={layout.num_rows}, D), got {tuple(rows.shape)}")
         if layout.num_rows == 0 or 0 in layout.shape:
             return rows
-        padded = layout.gather(self._codec_order(stage, rows))
+        values = self._codec_order(stage, rows)
         if stage not in self._scale_checked:  # once per stage: does the codec's scale fit the rows?
             self._scale_checked.add(stage)
-            valid = layout.point_mask & layout.element_mask[..., None]
-            advice = scale_advice(stage, self.diffusion[stage].codec, padded, valid)
+            advice = scale_advice(stage, self.diffusion[stage].codec, values[None, None], None)
             if advice is not None:
                 warnings.warn(advice, UserWarning, stacklevel=2)
-        out = self.diffusion[stage].refine(
-            padded,
+        refined = self.diffusion[stage].refine_points(  # the padded layout is built only if needed
+            values,
+            layout.slot,
             layout.element_mask,
             layout.point_mask,
             num_steps=self.num_steps,
             start=self.start,
             generator=self.generator,
         )
-        refined = out.refined
         if self.host_gradient != 1.0 and torch.is_grad_enabled():
             # same values; the refiners' share of the gradient is scaled by host_gradient
-            delta = refined - padded
-            refined = padded + (delta.detach() + self.host_gradient * (delta - delta.detach()))
-        return self._codec_order(stage, layout.scatter(refined))
+            delta = refined - values
+            refined = values + (delta.detach() + self.host_gradient * (delta - delta.detach()))
+        return self._codec_order(stage, refined)
 
     # ------------------------------------------------------------------ hooks
     def _enter(self, module: nn.Module, args: tuple, kwargs: dict):

@@ -352,7 +352,9 @@ SCALE_LIMIT = 2.0
 _SCALE_KEYWORD = {"pt2pl": "distance_scale", "pl2pl": "distance_scale", "cart": "position_scale"}
 
 
-def scale_advice(stage: str, codec: FeatureCodec, rows: torch.Tensor, valid: torch.Tensor) -> str | None:
+def scale_advice(
+    stage: str, codec: FeatureCodec, rows: torch.Tensor, valid: torch.Tensor | None = None
+) -> str | None:
     """A warning when most of a stage's rows lie far outside its codec's range, else ``None``.
 
     The noise level ``t_trunc`` stands for, and what the docs say a setting means, both assume
@@ -361,12 +363,12 @@ def scale_advice(stage: str, codec: FeatureCodec, rows: torch.Tensor, valid: tor
     percentile of ``|value|`` to two significant figures, as :func:`fit_scales` fits it.
 
     Shapes:
-        rows ``(B, N, P, D)`` in the codec's channel order; valid ``(B, N, P)``.
+        rows ``(B, N, P, D)`` in the codec's channel order; valid ``(B, N, P)`` (None: every row).
     """
     lin = list(codec.linear_dims)
-    if not lin or not bool(valid.any()):
+    flat = rows.detach().reshape(-1, rows.size(-1)) if valid is None else rows.detach()[valid]
+    if not lin or len(flat) == 0:
         return None
-    flat = rows.detach()[valid]
     values = flat[:, lin].abs().to(torch.float64)
     scale = torch.tensor(codec.scale, dtype=values.dtype, device=values.device)
     far = float(((values / scale) > SCALE_LIMIT).any(-1).to(torch.float64).mean())

@@ -479,6 +479,27 @@ class MapDiffusion(nn.Module):
             refined = torch.where(changed[..., None, None], refined, online)
         return RefineOutput(refined, out.timesteps, changed, trust, spread, choice)
 
+    def refine_points(
+        self,
+        values: torch.Tensor,
+        slot: torch.Tensor,
+        element_mask: torch.Tensor,
+        point_mask: torch.Tensor,
+        num_steps: int = 1,
+        start: str = "deterministic",
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """:meth:`refine` of a map given as its valid points alone, bit for bit ``refine``'s result
+        there: ``values`` ``(V, D)`` are the points at the flat indices ``slot`` ``(V,)`` into a
+        ``(B, N, P)`` map, one for each valid point (``point_mask & element_mask``). A mostly padded
+        map (a whole QCNet map) is refined without building its padded layout. Returns ``(V, D)``.
+
+        Raises:
+            ValueError: shapes that do not fit, a ``slot`` that misses or repeats a valid point,
+                or NaN / inf in ``values``.
+        """
+        return sparse.refine_flat(self, values, slot, element_mask, point_mask, num_steps, start, generator)
+
     def sample(
         self,
         online: torch.Tensor,

@@ -13,6 +13,7 @@ from __future__ import annotations
 import torch
 
 from mapdiffusion import samplers
+from mapdiffusion._validation import check_finite, check_mask, check_tensor
 from mapdiffusion.denoisers.trust import smooth_linear
 
 SPARSE_FILL = 0.25
@@ -22,6 +23,12 @@ SMOOTHING_BUCKETS = (16, 32, 64, 128)
 """The learned smoothing step solves the spline densely, ``O(P³)`` per element, so rows are solved
 in buckets by how far their points reach, and elements reaching past the last bucket (a few long
 boundaries of a whole Argoverse 2 log map, of up to 823 points) are returned unsmoothed."""
+
+SMOOTHING_MERGE_WORK = 2**23
+"""A bucket's rows join the next bucket's solve when that adds at most this much dense work
+(rows × the growth of the cubed length): each solve has a fixed cost of some thirty small kernels
+(forward and backward), which a few rows of a longer solve cost less than (a whole Argoverse 2 map:
+204 rows reach 16 points, 12 reach 22–90; four solves become two)."""
 
 
 def is_sparse(point_mask: torch.Tensor) -> bool:
@@ -46,10 +53,20 @@ def refine_valid_points(model, online, x, masks, num_steps: int, start: str, gen
     Shapes:
         online, x: ``(B, N, P, D)``. Returns ``(refined (B, N, P, D), timesteps)``.
     """
-    b, n, p, d = x.shape
+    d = x.size(-1)
     slot = masks[1].reshape(-1).nonzero().squeeze(1)
-    x_valid = x.reshape(-1, d)[slot]
-    z = model.codec.encode(x_valid)
+    refined, timesteps = refine_points(
+        model, x.reshape(-1, d)[slot], slot, masks, num_steps, start, generator
+    )
+    return online.reshape(-1, d).index_copy(0, slot, refined).view(online.shape), timesteps
+
+
+def refine_points(model, values, slot, masks, num_steps: int, start: str, generator):
+    """:func:`refine_valid_points` given the valid points alone: ``values`` ``(V, D)`` at the flat
+    ``slot`` ``(V,)`` (increasing) of a padded map whose ``point_mask`` is ``masks[1]``. Returns
+    ``(refined (V, D), timesteps)``; no padded map is built (but for the noise of a noised start)."""
+    b, n, p = masks[1].shape
+    z = model.codec.encode(values)
     x_start = z
     if start == "noised":
         eps = torch.randn((b, n, p, z.size(-1)), generator=generator, dtype=z.dtype).to(z.device)
@@ -63,8 +80,66 @@ def refine_valid_points(model, online, x, masks, num_steps: int, start: str, gen
     grid = model.truncation.inference_timesteps(num_steps)
     out = samplers.ddim(denoise, x_start, grid, model.schedule)
     latent = model.smoothing_step_valid(out.sample, slot, (b, n, p))
-    refined = model.codec.apply_refinement(x_valid, z, latent)
-    return online.reshape(-1, d).index_copy(0, slot, refined).view(online.shape), out.timesteps
+    return model.codec.apply_refinement(values, z, latent), out.timesteps
+
+
+def refine_flat(model, values, slot, element_mask, point_mask, num_steps: int, start: str, generator):
+    """:meth:`~mapdiffusion.MapDiffusion.refine_points`: the checks, then the valid-points path (a
+    sparse map, no trust head) or ``refine`` on the padded map built from ``values``."""
+    d = model.codec.input_dim
+    if start not in ("deterministic", "noised"):
+        raise ValueError(f"start must be 'deterministic' or 'noised', got {start!r}")
+    check_tensor("values", values, 2, f"(V, D={d})")
+    if values.size(-1) != d:
+        raise ValueError(
+            f"values must have shape (V, D={d}) for the {model.codec.name} codec, got {tuple(values.shape)}"
+        )
+    if not isinstance(point_mask, torch.Tensor) or point_mask.dim() != 3:
+        raise ValueError("point_mask must be a bool tensor of shape (B, N, P)")
+    b, n, p = point_mask.shape
+    check_mask("point_mask", point_mask, (b, n, p), "(B, N, P)", values.device)
+    check_mask("element_mask", element_mask, (b, n), "(B, N)", values.device)
+    valid = point_mask & element_mask[..., None]
+    v = values.size(0)
+    if not isinstance(slot, torch.Tensor) or slot.dtype != torch.long or tuple(slot.shape) != (v,):
+        raise ValueError(f"slot must be a long tensor of shape (V={v},), the flat index of each value")
+    inside = bool(((slot >= 0) & (slot < b * n * p)).all())
+    if (
+        not inside
+        or int(valid.sum()) != v
+        or not bool(valid.reshape(-1)[slot.clamp(0, max(b * n * p - 1, 0))].all())
+    ):
+        raise ValueError(
+            f"slot must index each of the {int(valid.sum())} valid points (point_mask & element_mask) "
+            f"once, got {v} slots"
+        )
+    check_finite("values", values)
+    if p < model.config.min_points:
+        raise ValueError(f"point_mask must have P >= {model.config.min_points} points per element, got P={p}")
+    weight = next(model.denoiser.parameters())
+    if values.dtype != weight.dtype or values.device != weight.device:
+        raise TypeError(
+            f"values is {values.dtype} on {values.device} but the model is {weight.dtype} on "
+            f"{weight.device}; convert one to match"
+        )
+    if v == 0:
+        return values.clone()
+    order = None
+    if not bool((slot[1:] > slot[:-1]).all()):
+        order = torch.argsort(slot)
+        slot, values = slot[order], values[order]
+    if len(torch.unique_consecutive(slot)) != v:
+        raise ValueError("slot must index each valid point once, got a slot twice")
+    if model.trust is None and is_sparse(valid):
+        masks = (element_mask, valid, None, None, None, None, None)
+        refined, _ = refine_points(model, values, slot, masks, num_steps, start, generator)
+    else:
+        padded = values.new_zeros(b * n * p, d).index_copy(0, slot, values).view(b, n, p, d)
+        out = model.refine(
+            padded, element_mask, point_mask, num_steps=num_steps, start=start, generator=generator
+        )
+        refined = out.refined.reshape(-1, d)[slot]
+    return refined if order is None else torch.empty_like(refined).index_copy(0, order, refined)
 
 
 def smoothing_delta(
@@ -75,8 +150,9 @@ def smoothing_delta(
     scale: tuple[float, ...],
 ) -> torch.Tensor:
     """``S_λ(z) - z`` of the learned smoothing step on the valid points of a padded map, each row
-    solved in the smallest of :data:`SMOOTHING_BUCKETS` its points reach into; zero for rows of
-    fewer than three points or reaching past the last bucket.
+    solved in the smallest of :data:`SMOOTHING_BUCKETS` its points reach into (or a longer one, by
+    :data:`SMOOTHING_MERGE_WORK`; a row's solve is the same on any length that covers it, its
+    padding unweighted); zero for rows of fewer than three points or reaching past the last bucket.
 
     Args:
         values: the valid points' latent values, in the order of ``slot``.
@@ -93,12 +169,8 @@ def smoothing_delta(
     reach = torch.zeros(b * n, dtype=torch.long, device=slot.device)
     reach = reach.scatter_reduce(0, element, position + 1, "amax")
     count = torch.bincount(element, minlength=b * n)
-    delta, low = torch.zeros_like(values), 2
-    for high in SMOOTHING_BUCKETS:  # each bucket's dense solve is its own size
-        rows = (reach > low) & (reach <= high) & (count >= 3)
-        low = high
-        if not bool(rows.any()):
-            continue
+    delta = torch.zeros_like(values)
+    for rows in _buckets(reach, count):  # each dense solve is its own size
         length, num_rows = int(reach[rows].max()), int(rows.sum())
         rank = torch.cumsum(rows, 0) - 1
         take = rows[element].nonzero().squeeze(1)
@@ -109,3 +181,21 @@ def smoothing_delta(
         smooth = smooth_linear(part, mask, lam, "length", scale)
         delta = delta.index_copy(0, take, (smooth - part).reshape(num_rows * length, -1)[where])
     return delta
+
+
+def _buckets(reach: torch.Tensor, count: torch.Tensor) -> list[torch.Tensor]:
+    """The rows of each solve: :data:`SMOOTHING_BUCKETS` by reach, a bucket joined to the next
+    while that adds at most :data:`SMOOTHING_MERGE_WORK`. Shapes: ``(B·N,)`` → a list of ``(B·N,)`` bool."""
+    groups, low = [], 2
+    for high in SMOOTHING_BUCKETS:
+        rows = (reach > low) & (reach <= high) & (count >= 3)
+        low = high
+        if bool(rows.any()):
+            groups.append((rows, int(rows.sum()), int(reach[rows].max())))
+    out = []
+    for rows, num, length in groups:
+        if out and out[-1][1] * (length**3 - out[-1][2] ** 3) <= SMOOTHING_MERGE_WORK:
+            rows, num = rows | out[-1][0], num + out[-1][1]
+            out.pop()
+        out.append((rows, num, length))
+    return [rows for rows, _, _ in out]

@@ -149,6 +149,33 @@ def test_rows_are_smoothed_in_length_buckets_and_the_longest_are_left_alone():
     assert torch.equal(out[0, -1], x[0, -1])
 
 
+@pytest.mark.parametrize(
+    "reach, groups",
+    [
+        ((16,) * 300 + (90, 90), [300, 2]),  # many short rows keep their own solve
+        ((16,) * 3 + (40,) * 2 + (90,) * 2, [7]),  # a few rows join the longest solve
+        ((20,) * 3 + (60,) * 40 + (120,) * 20, [43, 20]),
+    ],
+)
+def test_a_bucket_joins_the_next_solve_only_while_that_is_cheap(monkeypatch, reach, groups):
+    from mapdiffusion import sparse
+
+    reach = torch.tensor(reach)
+    got = sparse._buckets(reach, torch.full_like(reach, 5))
+    assert [int(rows.sum()) for rows in got] == groups
+    assert bool(torch.stack(got).sum(0).eq(1).all())  # every row in exactly one solve
+    g = torch.Generator().manual_seed(0)
+    shape = (1, len(reach), 128)
+    slot = torch.cat([i * 128 + torch.arange(int(r)) for i, r in enumerate(reach)])
+    values = torch.randn(len(slot), 2, generator=g, dtype=torch.float64).cumsum(0)
+    merged = sparse.smoothing_delta(values, slot, shape, LAM, (1.0, 1.0))
+    monkeypatch.setattr(sparse, "SMOOTHING_MERGE_WORK", -1)  # every bucket alone
+    assert len(sparse._buckets(reach, torch.full_like(reach, 5))) == len(
+        {min(b for b in SMOOTHING_BUCKETS if b >= r) for r in reach.tolist()}
+    )
+    torch.testing.assert_close(merged, sparse.smoothing_delta(values, slot, shape, LAM, (1.0, 1.0)))
+
+
 def test_the_export_refuses_a_model_with_the_step():
     from mapdiffusion.export import RefineProgram
 

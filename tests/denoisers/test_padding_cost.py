@@ -348,3 +348,99 @@ def test_a_group_cut_short_of_its_reach_would_change_the_output(monkeypatch):
         )
         wrong = model(x, t, element_mask, point_mask)
     assert not torch.allclose(right, wrong, atol=1e-3)
+
+
+def _moved_refiner(kind: str, trust: bool = False, smoothing: float = 2.0):
+    from mapdiffusion import MapDiffusion, MapDiffusionConfig, TrustConfig, polar
+
+    torch.manual_seed(0)
+    model = MapDiffusion(
+        MapDiffusionConfig(
+            codec=polar(20.0),
+            denoiser=DenoiserConfig(kind=kind, hidden_dim=16, num_heads=2),
+            t_trunc=8,
+            smoothing=0.0 if trust else smoothing,
+            trust=TrustConfig() if trust else None,
+        )
+    )
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn(p.shape) * 0.05)
+        if trust:  # the head refines every element, so the refinement shows
+            from mapdiffusion.denoisers.trust import REFINED
+
+            model.trust.choice.bias[REFINED] += 100.0
+    return model
+
+
+@pytest.mark.parametrize(
+    "kind, trust, fill",
+    [
+        ("unet1d", False, "sparse"),
+        ("transformer", False, "sparse"),
+        ("unet1d", True, "sparse"),
+        ("unet1d", False, "dense"),
+    ],
+)
+@pytest.mark.parametrize("shuffled", [False, True])
+def test_refine_points_gives_refines_numbers_and_gradients_from_the_valid_points_alone(
+    kind, trust, fill, shuffled
+):
+    """Bit for bit ``refine``'s values at the valid slots and the same gradients, whichever path
+    (valid points, or the padded map for a trust head or a dense map) and in any slot order."""
+    from mapdiffusion import sparse as md
+
+    model = _moved_refiner(kind, trust)
+    lengths = LENGTHS if fill == "sparse" else [20, 18, 16, 20]
+    x, element_mask, point_mask = whole_map(lengths, p=256 if fill == "sparse" else 20, d=3)
+    assert (point_mask.float().mean() < md.SPARSE_FILL) == (fill == "sparse")
+    x = (x * torch.tensor([10.0, 1.0, 1.0])).requires_grad_(True)
+    slot = point_mask.reshape(-1).nonzero().squeeze(1)
+    if shuffled:
+        slot = slot[torch.randperm(len(slot), generator=torch.Generator().manual_seed(3))]
+    gen = lambda: torch.Generator().manual_seed(5)  # noqa: E731
+    ref = model.refine(x, element_mask, point_mask, num_steps=2, start="noised", generator=gen()).refined
+    ref = ref.reshape(-1, 3)[slot]
+    values = x.reshape(-1, 3)[slot]
+    out = model.refine_points(
+        values, slot, element_mask, point_mask, num_steps=2, start="noised", generator=gen()
+    )
+    assert torch.equal(out, ref)
+    assert (out - values).abs().max() > 1e-3  # it did refine
+    w = torch.randn(out.shape, generator=torch.Generator().manual_seed(7))
+    params = [p for p in model.parameters() if p.requires_grad]
+    g_ref = torch.autograd.grad((ref * w).sum(), [x, *params], allow_unused=True)
+    g_out = torch.autograd.grad((out * w).sum(), [x, *params], allow_unused=True)
+    for a, b in zip(g_ref, g_out):
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert torch.allclose(a, b, rtol=0, atol=1e-6)
+
+
+def test_refine_points_names_what_does_not_fit():
+    model = _moved_refiner("unet1d")
+    x, element_mask, point_mask = whole_map(d=3)
+    slot = point_mask.reshape(-1).nonzero().squeeze(1)
+    values = x.reshape(-1, 3)[slot]
+    with pytest.raises(ValueError, match=r"values must have shape \(V, D=3\)"):
+        model.refine_points(values[:, :2], slot, element_mask, point_mask)
+    with pytest.raises(ValueError, match="slot must index each of the"):
+        model.refine_points(values[1:], slot[1:], element_mask, point_mask)  # a valid point missing
+    twice = slot.clone()
+    twice[1] = twice[0]
+    with pytest.raises(ValueError, match="slot twice"):
+        model.refine_points(values, twice, element_mask, point_mask)
+    outside = slot.clone()
+    outside[-1] = point_mask.numel()
+    with pytest.raises(ValueError, match="slot must index"):
+        model.refine_points(values, outside, element_mask, point_mask)
+    with pytest.raises(ValueError, match="slot must be a long tensor"):
+        model.refine_points(values, slot.to(torch.int32), element_mask, point_mask)
+    bad = values.clone()
+    bad[4, 1] = float("nan")
+    with pytest.raises(ValueError, match="values holds NaN or inf"):
+        model.refine_points(bad, slot, element_mask, point_mask)
+    with pytest.raises(TypeError, match="values is torch.float64"):
+        model.refine_points(values.double(), slot, element_mask, point_mask)
+    with pytest.raises(ValueError, match="start must be"):
+        model.refine_points(values, slot, element_mask, point_mask, start="sideways")
