@@ -492,13 +492,17 @@ class MapDiffusion(nn.Module):
         """:meth:`refine` of a map given as its valid points alone, bit for bit ``refine``'s result
         there: ``values`` ``(V, D)`` are the points at the flat indices ``slot`` ``(V,)`` into a
         ``(B, N, P)`` map, one for each valid point (``point_mask & element_mask``). A mostly padded
-        map (a whole QCNet map) is refined without building its padded layout. Returns ``(V, D)``.
+        map (a whole QCNet map) is refined without building its padded layout, unless a subclass
+        overrides :meth:`refine` (then that is called on the padded map). Returns ``(V, D)``.
 
         Raises:
             ValueError: shapes that do not fit, a ``slot`` that misses or repeats a valid point,
                 or NaN / inf in ``values``.
         """
-        return sparse.refine_flat(self, values, slot, element_mask, point_mask, num_steps, start, generator)
+        direct = type(self).refine is MapDiffusion.refine  # a subclass's own refine is called
+        return sparse.refine_flat(
+            self, values, slot, element_mask, point_mask, num_steps, start, generator, direct
+        )
 
     def sample(
         self,

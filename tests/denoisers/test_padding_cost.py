@@ -417,6 +417,27 @@ def test_refine_points_gives_refines_numbers_and_gradients_from_the_valid_points
             assert torch.allclose(a, b, rtol=0, atol=1e-6)
 
 
+def test_refine_points_calls_a_subclasss_own_refine():
+    """A subclass that overrides ``refine`` (a stand-in, a custom sampler) is not bypassed."""
+    import dataclasses
+
+    from mapdiffusion import MapDiffusion
+
+    class Shifted(MapDiffusion):
+        def refine(self, online, element_mask=None, point_mask=None, **kw):
+            out = super().refine(online, element_mask, point_mask, **kw)
+            return dataclasses.replace(out, refined=out.refined + 1.0)
+
+    x, element_mask, point_mask = whole_map(d=3)
+    model = Shifted(_moved_refiner("unet1d").config)
+    slot = point_mask.reshape(-1).nonzero().squeeze(1)
+    values = x.reshape(-1, 3)[slot]
+    with torch.no_grad():
+        out = model.refine_points(values, slot, element_mask, point_mask)
+        ref = model.refine(x, element_mask, point_mask).refined.reshape(-1, 3)[slot]
+    assert torch.equal(out, ref)
+
+
 def test_refine_points_names_what_does_not_fit():
     model = _moved_refiner("unet1d")
     x, element_mask, point_mask = whole_map(d=3)
