@@ -86,9 +86,10 @@ def refine_points(model, values, slot, masks, num_steps: int, start: str, genera
 def refine_flat(
     model, values, slot, element_mask, point_mask, num_steps: int, start: str, generator, direct: bool = True
 ):
-    """:meth:`~mapdiffusion.MapDiffusion.refine_points`: the checks, then the valid-points path (a
-    sparse map, no trust head, ``direct``: ``refine`` not overridden) or ``model.refine`` on the
-    padded map built from ``values``."""
+    """:meth:`~mapdiffusion.MapDiffusion.refine_points`: the checks, then the valid-points path (no
+    trust head, ``direct``: ``refine`` not overridden; a dense map too, such as QCNet's pl2pl sets,
+    which then skip the padded map's checks, fill and codec work) or ``model.refine`` on the padded
+    map built from ``values``."""
     d = model.codec.input_dim
     if start not in ("deterministic", "noised"):
         raise ValueError(f"start must be 'deterministic' or 'noised', got {start!r}")
@@ -133,7 +134,7 @@ def refine_flat(
         slot, values = slot[order], values[order]
     if len(torch.unique_consecutive(slot)) != v:
         raise ValueError("slot must index each valid point once, got a slot twice")
-    if direct and model.trust is None and is_sparse(valid):
+    if direct and model.trust is None and not torch.compiler.is_compiling():  # sparse or dense
         masks = (element_mask, valid, None, None, None, None, None)
         refined, _ = refine_points(model, values, slot, masks, num_steps, start, generator)
     else:

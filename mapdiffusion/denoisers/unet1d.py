@@ -131,7 +131,8 @@ class UNet1DDenoiser(Denoiser):
     def _forward_valid(
         self, values, slot, t, element_mask, point_mask, cond, cond_mask, element_class, context
     ):
-        """The valid points packed end to end straight from ``values``: no padded map is built."""
+        """The valid points packed end to end straight from ``values``: no padded map is built
+        (where ``_forward`` would pack them too; a dense map takes the padded forward)."""
         if self.neighbours is not None or torch.compiler.is_compiling():
             return super()._forward_valid(
                 values, slot, t, element_mask, point_mask, cond, cond_mask, element_class, context
@@ -139,7 +140,11 @@ class UNet1DDenoiser(Denoiser):
         b, n, p = point_mask.shape
         mult = 2**self.levels
         length = p + (-p) % mult
-        packed = PackedRows(F.pad(point_mask.reshape(b * n, p), (0, length - p)), mult)
+        packed = PackedRows.of(F.pad(point_mask.reshape(b * n, p), (0, length - p)), mult)
+        if packed is None:  # a dense map: the padded forward, as ``_forward`` runs it (same numbers)
+            return super()._forward_valid(
+                values, slot, t, element_mask, point_mask, cond, cond_mask, element_class, context
+            )
         pos = packed.start[slot // p] + slot % p
         rows = values.new_zeros(values.size(1), packed.total)
         rows[:, pos] = values.T

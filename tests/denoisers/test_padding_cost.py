@@ -380,6 +380,7 @@ def _moved_refiner(kind: str, trust: bool = False, smoothing: float = 2.0):
         ("transformer", False, "sparse"),
         ("unet1d", True, "sparse"),
         ("unet1d", False, "dense"),
+        ("transformer", False, "dense"),
     ],
 )
 @pytest.mark.parametrize("shuffled", [False, True])
