@@ -83,25 +83,29 @@ class MapDiffusion(nn.Module):
             raise ValueError(
                 f"{name} must have shape (B, N, P, D={d}) for the {self.codec.name} codec, got {tuple(x.shape)}"
             )
-        if x.shape[2] < self.config.min_points:
+        self._check_fits(name, x, x.shape[2])
+        element_mask, point_mask = resolve_masks(x, element_mask, point_mask)
+        check_finite(name, x, point_mask)
+        filled = x.masked_fill(~point_mask[..., None], 0.0)
+        return filled, element_mask, point_mask
+
+    def _check_fits(self, name: str, x: torch.Tensor, p: int) -> None:
+        """``P >= min_points``, and ``x`` of the model's dtype and device."""
+        if p < self.config.min_points:
             raise ValueError(
-                f"{name} must have P >= {self.config.min_points} points per element, got P={x.shape[2]}"
+                f"{name} must have P >= {self.config.min_points} points per element, got P={p}"
                 + (
                     " (a single point has no direction; set min_points=1 for set-valued inputs)"
-                    if x.shape[2] == 1
+                    if p == 1
                     else ""
                 )
             )
-        element_mask, point_mask = resolve_masks(x, element_mask, point_mask)
-        check_finite(name, x, point_mask)
         weight = next(self.denoiser.parameters())
         if x.dtype != weight.dtype or x.device != weight.device:
             raise TypeError(
                 f"{name} is {x.dtype} on {x.device} but the model is {weight.dtype} on {weight.device}; "
                 "convert one to match"
             )
-        filled = x.masked_fill(~point_mask[..., None], 0.0)
-        return filled, element_mask, point_mask
 
     def _context(self, context_polylines, context_mask, batch: int):
         """Context polylines in the latent (encoded like the map), or ``(None, None)``."""

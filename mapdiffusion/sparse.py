@@ -107,33 +107,22 @@ def refine_flat(
     v = values.size(0)
     if not isinstance(slot, torch.Tensor) or slot.dtype != torch.long or tuple(slot.shape) != (v,):
         raise ValueError(f"slot must be a long tensor of shape (V={v},), the flat index of each value")
+    count = int(valid.sum())
     inside = bool(((slot >= 0) & (slot < b * n * p)).all())
-    if (
-        not inside
-        or int(valid.sum()) != v
-        or not bool(valid.reshape(-1)[slot.clamp(0, max(b * n * p - 1, 0))].all())
-    ):
+    if not inside or count != v or not bool(valid.reshape(-1)[slot].all()):
         raise ValueError(
-            f"slot must index each of the {int(valid.sum())} valid points (point_mask & element_mask) "
-            f"once, got {v} slots"
+            f"slot must index each of the {count} valid points (point_mask & element_mask) once, got {v} slots"
         )
     check_finite("values", values)
-    if p < model.config.min_points:
-        raise ValueError(f"point_mask must have P >= {model.config.min_points} points per element, got P={p}")
-    weight = next(model.denoiser.parameters())
-    if values.dtype != weight.dtype or values.device != weight.device:
-        raise TypeError(
-            f"values is {values.dtype} on {values.device} but the model is {weight.dtype} on "
-            f"{weight.device}; convert one to match"
-        )
+    model._check_fits("values", values, p)
     if v == 0:
         return values.clone()
     order = None
     if not bool((slot[1:] > slot[:-1]).all()):
         order = torch.argsort(slot)
         slot, values = slot[order], values[order]
-    if len(torch.unique_consecutive(slot)) != v:
-        raise ValueError("slot must index each valid point once, got a slot twice")
+        if not bool((slot[1:] > slot[:-1]).all()):
+            raise ValueError("slot must index each valid point once, got a slot twice")
     if direct and model.trust is None and not torch.compiler.is_compiling():  # sparse or dense
         masks = (element_mask, valid, None, None, None, None, None)
         refined, _ = refine_points(model, values, slot, masks, num_steps, start, generator)
