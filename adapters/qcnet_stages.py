@@ -67,11 +67,13 @@ _DISTANCE_SCALES = {"pt2pl": 20.0, "pl2pl": 50.0}
 #: attention is quadratic, and it skips the padding of short polygons (QCNet's maps pad every
 #: polygon to the longest); 4 heads in its element context, as the map benchmark's refiners.
 #: pl2pl's rows are sets of single vectors with no ordered axis: the Transformer, as narrow, with
-#: one head across each set (the set attention is most of its cost).
+#: one head across each set, read through 8 inducing tokens (``set_inducing``: ``2·N·8`` instead of
+#: the ``N²`` of a set of up to 250 edges, where the full attention was a third of its cost; pass
+#: ``set_inducing=0`` for the full attention).
 DEFAULT_DENOISERS: dict[str, dict[str, object]] = {
     "pt2pl": {"kind": "unet1d", "hidden_dim": 16, "depth": 1, "num_heads": 4},
     "cart": {"kind": "unet1d", "hidden_dim": 16, "depth": 1, "num_heads": 4},
-    "pl2pl": {"kind": "transformer", "hidden_dim": 16, "depth": 1, "num_heads": 1},
+    "pl2pl": {"kind": "transformer", "hidden_dim": 16, "depth": 1, "num_heads": 1, "set_inducing": 8},
 }
 
 CART_SMOOTHING = 1.0

@@ -29,7 +29,7 @@ disturbed call is the closest to the intrinsic cost. At 1 and 2 threads
 
     python benchmarks/qcnet_cost.py [--repeats 5] [--old] [--out runs/qcnet_cost.json]
     python benchmarks/qcnet_cost.py --stages pl2pl all --one-pass   # the row groups on and off
-    python benchmarks/qcnet_cost.py --stages pl2pl all --inducing 4 8  # pl2pl's set attention, cheaper
+    python benchmarks/qcnet_cost.py --stages pl2pl all --inducing 0 4  # pl2pl's set attention, full / 4 tokens
     python benchmarks/qcnet_cost.py --quick          # smoke test: one map, 1 thread, 1 repeat
     python benchmarks/qcnet_cost.py --quality map predict --predict-quick --seeds 0 1 2
     python benchmarks/qcnet_cost.py --quality map --map-refiners new new+tangent --work runs/q
@@ -92,6 +92,13 @@ STAGE_SETS = (("pt2pl",), ("cart",), ("pl2pl",), STAGES)
 ONE_PASS = "new, one pass"
 """``--one-pass``: the new defaults with the Transformer's row groups turned off
 (:func:`~mapdiffusion.denoisers.transformer.row_buckets`), the padded pass it had before."""
+
+
+def inducing_name(m: int) -> str:
+    """The name of ``--inducing m``'s refiner set (0: the full attention)."""
+    return "new, pl2pl full attention" if m == 0 else f"new, pl2pl {m} inducing"
+
+
 TARGETS = {"pt2pl": 1.15, "cart": 1.15, "pl2pl": 1.30, "all": 1.50}
 """Issue 15: the most one refinement step may cost, eval forward, as a ratio to the bare encoder."""
 DIFFUSION_TARGET = 1.50
@@ -359,7 +366,7 @@ def run_cost(args, maps: list[tuple[str, HeteroData]]) -> dict:
     if args.one_pass:
         configs[ONE_PASS] = NEW_DEFAULTS
     for m in args.inducing or ():
-        configs[f"new, pl2pl {m} inducing"] = {**NEW_DEFAULTS, "pl2pl": {"set_inducing": m}}
+        configs[inducing_name(m)] = {**NEW_DEFAULTS, "pl2pl": {"set_inducing": m}}
     stage_sets = [s for s in STAGE_SETS if stage_name(s) in args.stages]
     threads = (1,) if args.quick else tuple(args.threads)
     repeats = 1 if args.quick else args.repeats
@@ -561,15 +568,41 @@ def map_quality_table(results: dict) -> str:
     return "\n".join(lines)
 
 
+PREDICT_STAGES = ("pt2pl", "cart", "pl2pl", "all")
+
+
+@contextlib.contextmanager
+def _pl2pl_inducing(m: int | None):
+    """``default_diffusion``'s pl2pl refiner with ``set_inducing = m`` while the block runs (None:
+    unchanged), for the bench-predict runs of ``--inducing``."""
+    entry = DEFAULT_DENOISERS["pl2pl"]
+    saved = dict(entry)
+    if m is not None:
+        entry["set_inducing"] = m
+    try:
+        yield
+    finally:
+        entry.clear()
+        entry.update(saved)
+
+
 def run_predict_quality(
-    root: Path, out: Path, seeds: tuple[int, ...], horizon: float, quick: bool = False
+    root: Path,
+    out: Path,
+    seeds: tuple[int, ...],
+    horizon: float,
+    quick: bool = False,
+    stages: tuple[str, ...] = PREDICT_STAGES,
+    inducing: tuple[int, ...] = (),
+    old: bool = True,
 ) -> dict:
     """bench-predict's QCNet-style rows, the refiners at the old and at the new defaults.
 
     Old: every stage the Transformer at hidden 64, depth 2, 4 heads (``DenoiserConfig``'s
-    defaults, what ``default_diffusion`` built before issue 15). New: ``default_diffusion``'s own
-    defaults (``TrainSettings(refiner_sizes="library")``). Everything else is bench-predict's
-    default training; the online and ground-truth rows are trained once.
+    defaults, what ``default_diffusion`` built before issue 15), with the online and ground-truth
+    rows. New: ``default_diffusion``'s own defaults (``TrainSettings(refiner_sizes="library")``).
+    For each ``m`` of ``inducing``, the new defaults with pl2pl's ``set_inducing = m`` (0: the full
+    attention). Everything else is bench-predict's default training.
     """
     from dataclasses import replace
 
@@ -577,9 +610,14 @@ def run_predict_quality(
     from mapdiffusion.bench import predict_methods as pm
 
     base = pb.PredictBenchConfig.quick() if quick else pb.PredictBenchConfig()
-    stages = ("pt2pl", "cart", "pl2pl", "all")
-    runs = {
-        "old": (
+    library = replace(base.train, refiner_sizes="library")
+    new_variants = [
+        pm.Variant("qcnet", "online+diffusion", s, "transformer" if s == "pl2pl" else "unet1d")
+        for s in stages
+    ]
+    runs: dict[str, tuple] = {}
+    if old:
+        runs["old"] = (
             replace(
                 base.train,
                 refiner_hidden_dim=_OLD["hidden_dim"],
@@ -588,20 +626,18 @@ def run_predict_quality(
             ),
             [pm.Variant("qcnet", "online"), pm.Variant("qcnet", "gt")]
             + [pm.Variant("qcnet", "online+diffusion", s, "transformer") for s in stages],
-        ),
-        "new": (
-            replace(base.train, refiner_sizes="library"),
-            [
-                pm.Variant("qcnet", "online+diffusion", s, "transformer" if s == "pl2pl" else "unet1d")
-                for s in stages
-            ],
-        ),
-    }
+            None,
+        )
+    runs["new"] = (library, new_variants, None)
+    for m in inducing:
+        runs[inducing_name(m)] = (library, new_variants, m)
     results = {}
-    for name, (settings, variants) in runs.items():
+    for name, (settings, variants, m) in runs.items():
         cfg = replace(base, seeds=tuple(seeds), horizons=(horizon,), train=settings, variants=tuple(variants))
         started = time.perf_counter()
-        result = pb.run(root, out / "predict" / name, cfg=cfg)
+        folder = name.replace(", ", "_").replace(" ", "_")
+        with _pl2pl_inducing(m):
+            result = pb.run(root, out / "predict" / folder, cfg=cfg)
         rows = [r for r in result["rows"] if r["split"] == "test"]
         results[name] = {"rows": rows, "seconds": time.perf_counter() - started}
         print(f"  bench-predict, {name}: {results[name]['seconds']:.0f} s", flush=True)
@@ -609,6 +645,8 @@ def run_predict_quality(
 
 
 def predict_quality_table(results: dict) -> str:
+    """Mean ± std over seeds of every run in ``results`` side by side (baselines from ``old``)."""
+
     def stats(rows, stage, subset):
         picked = [r for r in rows if r["stage"] == stage and r["subset"] == subset]
         return (
@@ -620,22 +658,23 @@ def predict_quality_table(results: dict) -> str:
             else None
         )
 
+    names = list(results)
     lines = [
         "bench-predict test split, QCNet-style host, mean ± std over seeds",
-        "| subset | map | stage | " + " | ".join(f"old {m} | new {m}" for m in PREDICT_COLUMNS) + " |",
-        "|---|---|---|" + "---:|---:|" * len(PREDICT_COLUMNS),
+        "| subset | map | stage | " + " | ".join(f"{n} {m}" for m in PREDICT_COLUMNS for n in names) + " |",
+        "|---|---|---|" + "---:|" * len(PREDICT_COLUMNS) * len(names),
     ]
     fmt = lambda v: "" if v is None else f"{v[0]:.3f} ± {v[1]:.3f}"  # noqa: E731
+    stages = [st for st in PREDICT_STAGES if any(r["stage"] == st for n in names for r in results[n]["rows"])]
     for subset in ("all", "turning"):
         for mp in ("online", "gt"):
-            base = stats([r for r in results["old"]["rows"] if r["map"] == mp], "-", subset)
+            base = stats([r for r in results.get("old", {"rows": []})["rows"] if r["map"] == mp], "-", subset)
             if base is not None:
-                cells = " | ".join(f"{fmt(base[m])} | " for m in PREDICT_COLUMNS)
+                cells = " | ".join(fmt(base[m]) + " |" * (len(names) - 1) for m in PREDICT_COLUMNS)
                 lines.append(f"| {subset} | {mp} | - | {cells} |")
-        for stage in ("pt2pl", "cart", "pl2pl", "all"):
-            old = stats(results["old"]["rows"], stage, subset)
-            new = stats(results["new"]["rows"], stage, subset)
-            cells = " | ".join(f"{fmt(old and old[m])} | {fmt(new and new[m])}" for m in PREDICT_COLUMNS)
+        for stage in stages:
+            got = {n: stats(results[n]["rows"], stage, subset) for n in names}
+            cells = " | ".join(fmt(got[n] and got[n][m]) for m in PREDICT_COLUMNS for n in names)
             lines.append(f"| {subset} | online+diffusion | {stage} | {cells} |")
     return "\n".join(lines)
 
@@ -648,7 +687,16 @@ def run_quality(args, root: Path) -> dict:
         results["map"] = run_map_quality(root, out, tuple(args.seeds), args.quick, args.map_refiners)
     if "predict" in args.quality:
         quick = args.quick or args.predict_quick
-        results["predict"] = run_predict_quality(root, out, tuple(args.seeds), args.horizon, quick)
+        results["predict"] = run_predict_quality(
+            root,
+            out,
+            tuple(args.seeds),
+            args.horizon,
+            quick,
+            stages=tuple(args.predict_stages),
+            inducing=tuple(args.inducing or ()),
+            old=not args.predict_without_old,
+        )
     print()
     if "map" in results:
         print(map_quality_table(results["map"]) + "\n")
@@ -676,7 +724,8 @@ def main() -> None:
         type=int,
         nargs="+",
         metavar="M",
-        help="also time the new defaults with pl2pl's set attention through M inducing tokens",
+        help="also time (and, with --quality predict, train) the new defaults with pl2pl's set "
+        "attention through M inducing tokens (0: the full attention)",
     )
     parser.add_argument(
         "--one-pass",
@@ -702,6 +751,18 @@ def main() -> None:
     )
     parser.add_argument(
         "--predict-quick", action="store_true", help="--quality predict: bench-predict's quick budget"
+    )
+    parser.add_argument(
+        "--predict-stages",
+        nargs="+",
+        choices=PREDICT_STAGES,
+        default=list(PREDICT_STAGES),
+        help="--quality predict: only these stages' refiner rows",
+    )
+    parser.add_argument(
+        "--predict-without-old",
+        action="store_true",
+        help="--quality predict: skip the old defaults' run (and its online and ground-truth rows)",
     )
     parser.add_argument("--horizon", type=float, default=3.0, help="--quality predict: future (s)")
     parser.add_argument("--work", type=Path, default=None, help="--quality: the benchmarks' output folder")

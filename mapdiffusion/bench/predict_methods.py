@@ -136,7 +136,8 @@ class TrainSettings:
         steps, batch_size, lr: AdamW steps under a one-cycle schedule, samples per step, peak rate.
         hidden_dim, refiner_hidden_dim: feature widths of the host and of the refiners.
         refiner_depth, refiner_heads: blocks and attention heads of the refiners.
-        refiner_sizes: ``"bench"``: every refiner is the variant's core at the three sizes above;
+        refiner_sizes: ``"bench"``: every refiner is the variant's core at the three sizes above
+            (pl2pl's Transformer with the full set attention);
             ``"library"``: the QCNet-style refiners are what
             :func:`~mapdiffusion.adapters.qcnet.default_diffusion` builds by default for their
             stage (core and sizes; the variant's core where it names one the stage takes), the
@@ -242,7 +243,8 @@ def build(variant: Variant, pset: PredictionSet, settings: TrainSettings, seed: 
                     2,
                     core="transformer" if st == "pl2pl" else variant.core,
                     **({"distance_scale": host.config.pl2pl_radius / 2} if st == "pl2pl" else {}),
-                    **({} if library else refiner_kw),
+                    # the bench's own pl2pl Transformer keeps the full set attention it was run with
+                    **({} if library else {**refiner_kw, **({"set_inducing": 0} if st == "pl2pl" else {})}),
                 )
                 for st in stages
             }

@@ -204,6 +204,7 @@ def test_refiner_sizes_pick_the_bench_sizes_or_the_adapter_defaults():
     for stage in ("pt2pl", "cart", "pl2pl"):
         d = refiner.diffusion[stage].config.denoiser
         assert (d.hidden_dim, d.depth, d.num_heads) == (24, 2, 2)
+    assert refiner.diffusion["pl2pl"].config.denoiser.set_inducing == 0  # the bench's full set attention
     library = pm.build(
         variant, pset, pm.TrainSettings(hidden_dim=16, refiner_sizes="library"), seed=0
     ).refiner

@@ -111,3 +111,39 @@ def test_the_cost_table_marks_eval_and_train_against_the_stage_target(qcnet_cost
     assert "✗" not in cart[4] and "✗" in cart[5]  # eval ×, train ×
     assert "✗" not in cart[10] and "✗" in cart[11]  # their fastest
     assert "✗" not in " ".join(whole)  # under the all-stage target
+
+
+def test_the_predict_table_puts_every_run_side_by_side(qcnet_cost):
+    def row(stage, value, mp="online+diffusion", subset="all"):
+        return {"stage": stage, "subset": subset, "map": mp, "minADE": value, "minFDE": 2 * value, "MR": 0.1}
+
+    results = {
+        "old": {"rows": [row("-", 1.0, mp="online"), row("pl2pl", 3.0), row("pl2pl", 5.0)]},
+        "new": {"rows": [row("pl2pl", 2.0), row("all", 4.0)]},
+        "new, pl2pl full attention": {"rows": [row("pl2pl", 6.0)]},
+    }
+    lines = qcnet_cost.predict_quality_table(results).splitlines()
+    header = [c.strip() for c in lines[1].strip("|").split("|")]
+    assert header[3:6] == ["old minADE", "new minADE", "new, pl2pl full attention minADE"]
+    cells = {tuple(c.strip() for c in line.strip("|").split("|")[:3]): line for line in lines[3:]}
+    pl2pl = [c.strip() for c in cells["all", "online+diffusion", "pl2pl"].strip("|").split("|")]
+    assert pl2pl[3:6] == ["4.000 ± 1.000", "2.000 ± 0.000", "6.000 ± 0.000"]
+    everything = [c.strip() for c in cells["all", "online+diffusion", "all"].strip("|").split("|")]
+    assert everything[3:6] == ["", "4.000 ± 0.000", ""]  # a stage a run did not train stays empty
+    online = [c.strip() for c in cells["all", "online", "-"].strip("|").split("|")]
+    assert online[3:6] == ["1.000 ± 0.000", "", ""]  # the baselines sit in old's column
+    assert ("all", "online+diffusion", "cart") not in cells  # no run trained it
+
+
+def test_an_inducing_run_builds_its_pl2pl_refiner_so_and_restores_the_default(qcnet_cost):
+    from mapdiffusion.adapters.qcnet import default_diffusion
+    from mapdiffusion.adapters.qcnet_stages import DEFAULT_DENOISERS
+
+    before = dict(DEFAULT_DENOISERS["pl2pl"])
+    with qcnet_cost._pl2pl_inducing(0):
+        assert default_diffusion("pl2pl", 2).config.denoiser.set_inducing == 0
+    with pytest.raises(RuntimeError), qcnet_cost._pl2pl_inducing(4):
+        assert default_diffusion("pl2pl", 2).config.denoiser.set_inducing == 4
+        raise RuntimeError("a failed run")
+    assert DEFAULT_DENOISERS["pl2pl"] == before
+    assert qcnet_cost.inducing_name(0) == "new, pl2pl full attention"
