@@ -237,14 +237,15 @@ def build(variant: Variant, pset: PredictionSet, settings: TrainSettings, seed: 
         if variant.map in REFINED:
             stages = STAGES if variant.stage == "all" else (variant.stage,)
             library = settings.refiner_sizes == "library"
+            # the bench's own sizes, with the full set attention its pl2pl rows were run with
+            stage_kw = {} if library else {**refiner_kw, "set_inducing": 0}
             models = {
                 st: default_diffusion(
                     st,
                     2,
                     core="transformer" if st == "pl2pl" else variant.core,
                     **({"distance_scale": host.config.pl2pl_radius / 2} if st == "pl2pl" else {}),
-                    # the bench's own pl2pl Transformer keeps the full set attention it was run with
-                    **({} if library else {**refiner_kw, **({"set_inducing": 0} if st == "pl2pl" else {})}),
+                    **stage_kw,
                 )
                 for st in stages
             }
