@@ -33,6 +33,8 @@ disturbed call is the closest to the intrinsic cost. At 1 and 2 threads
     python benchmarks/qcnet_cost.py --quick          # smoke test: one map, 1 thread, 1 repeat
     python benchmarks/qcnet_cost.py --quality map predict --predict-quick --seeds 0 1 2
     python benchmarks/qcnet_cost.py --quality map --map-refiners new new+tangent --work runs/q
+    python benchmarks/qcnet_cost.py --quality predict --predict-quick --predict-stages pl2pl all
+        --predict-without-old --inducing 0   # (one command) pl2pl's 8 tokens against the full attention
 
 ``--quality`` trains the old and the new defaults side by side on the two benchmarks' data and
 protocols: ``map``, bench-map's default run with one learned method, the cart stage's refiner
