@@ -668,16 +668,13 @@ def predict_quality_table(results: dict) -> str:
     ]
     fmt = lambda v: "" if v is None else f"{v[0]:.3f} ± {v[1]:.3f}"  # noqa: E731
     stages = [st for st in PREDICT_STAGES if any(r["stage"] == st for n in names for r in results[n]["rows"])]
+    keys = [(mp, "-") for mp in ("online", "gt")] + [("online+diffusion", st) for st in stages]
     for subset in ("all", "turning"):
-        for mp in ("online", "gt"):
-            base = stats([r for r in results.get("old", {"rows": []})["rows"] if r["map"] == mp], "-", subset)
-            if base is not None:
-                cells = " | ".join(fmt(base[m]) + " |" * (len(names) - 1) for m in PREDICT_COLUMNS)
-                lines.append(f"| {subset} | {mp} | - | {cells} |")
-        for stage in stages:
-            got = {n: stats(results[n]["rows"], stage, subset) for n in names}
-            cells = " | ".join(fmt(got[n] and got[n][m]) for m in PREDICT_COLUMNS for n in names)
-            lines.append(f"| {subset} | online+diffusion | {stage} | {cells} |")
+        for mp, stage in keys:
+            got = {n: stats([r for r in results[n]["rows"] if r["map"] == mp], stage, subset) for n in names}
+            if any(got.values()):  # the baselines sit in the column of the run that trained them (old)
+                cells = " | ".join(fmt(got[n] and got[n][m]) for m in PREDICT_COLUMNS for n in names)
+                lines.append(f"| {subset} | {mp} | {stage} | {cells} |")
     return "\n".join(lines)
 
 
