@@ -114,8 +114,12 @@ class BenchConfig:
 
 
 def _spread_stage(model, method, train, online, joint, cfg: BenchConfig, progress) -> None:
-    """Fit the spread of a method with a trust head to the trained model (``cfg.spread_steps``)."""
-    if method.trust and cfg.spread_steps:
+    """Fit the spread of a method with a trust head to the trained model (``cfg.spread_steps``).
+
+    The regression twin has no spread row (:func:`evaluate` scores the spread of the diffusion-trained
+    refiners only), and the stage never changes a choice, so the twin skips it.
+    """
+    if method.trust and cfg.spread_steps and not method.regression:
         lr = cfg.lr * mm.SPREAD_LR_FACTOR
         steps, frac = cfg.spread_steps, cfg.deterministic_fraction
         mm.fit_spread(

@@ -183,3 +183,25 @@ def test_evaluate_reports_the_movement_of_a_correct_map_and_spread_coverage():
     assert set(spreads) == {"u:spread", "t:spread"} and spreads["t:spread"]["start"] == "deterministic"
     for r in spreads.values():
         assert 0.0 <= r["coverage_1sigma"] <= r["coverage_2sigma"] <= 1.0
+
+
+def test_the_spread_stage_runs_for_the_refiners_with_a_spread_row_and_not_for_the_twin(monkeypatch):
+    fitted = []
+    monkeypatch.setattr(mm, "fit_spread", lambda model, method, *a, **k: fitted.append(method.name))
+    cfg = BenchConfig.quick()
+    for method in (
+        mm.LearnedMethod("t", "unet1d", trust=True),
+        mm.LearnedMethod("t:regression", "unet1d", trust=True, regression=True),
+        mm.LearnedMethod("u", "unet1d"),
+    ):
+        map_bench._spread_stage(None, method, None, None, None, cfg, None)
+    map_bench._spread_stage(
+        None,
+        mm.LearnedMethod("t", "unet1d", trust=True),
+        None,
+        None,
+        None,
+        dataclasses.replace(cfg, spread_steps=0),
+        None,
+    )
+    assert fitted == ["t"]
