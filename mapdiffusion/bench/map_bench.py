@@ -66,8 +66,8 @@ class BenchConfig:
 
     ``quality()`` is no part of that budget: one refiner with the neighbour layer, trained 6× longer
     on 8 error draws per patch (chosen on place-held-out validation,
-    ``benchmarks/map_place_validation.py``), with a trust head, and its regression twin; 2212 s when last
-    timed (session 14, over its 30-minute target), less the twin's spread stage since.
+    ``benchmarks/map_place_validation.py``), with a trust head, and its regression twin; over its
+    30-minute target (training alone took 1860 s when last timed).
     """
 
     train_steps: int = 600
