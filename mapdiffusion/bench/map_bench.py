@@ -113,13 +113,18 @@ class BenchConfig:
         return cls(train_steps=3600, ablation_steps=3600, num_draws=8, methods=QUALITY_METHODS)
 
 
+def _scores_spread(method: mm.LearnedMethod) -> bool:
+    """Whether :func:`evaluate` gives ``method`` a spread row: the diffusion-trained refiners only."""
+    return not method.regression
+
+
 def _spread_stage(model, method, train, online, joint, cfg: BenchConfig, progress) -> None:
     """Fit the spread of a method with a trust head to the trained model (``cfg.spread_steps``).
 
-    The regression twin has no spread row (:func:`evaluate` scores the spread of the diffusion-trained
-    refiners only), and the stage never changes a choice, so the twin skips it.
+    A method without a spread row (:func:`_scores_spread`: the regression twin) skips it; the stage
+    never changes a choice.
     """
-    if method.trust and cfg.spread_steps and not method.regression:
+    if method.trust and cfg.spread_steps and _scores_spread(method):
         lr = cfg.lr * mm.SPREAD_LR_FACTOR
         steps, frac = cfg.spread_steps, cfg.deterministic_fraction
         mm.fit_spread(
@@ -196,7 +201,7 @@ def evaluate(
         if (severity, component) == (1.0, "all"):
             n = patches.gt.shape[1]
             for method, model in models.items():
-                if method.regression:
+                if not _scores_spread(method):
                     continue
                 inputs = (model, method, patches, sim.online, sim.online_mask, sim.classes)
                 if method.trust:  # the head's predicted error of the map refine() returns
