@@ -10,7 +10,10 @@ truncation and jitter alone, at the deterministic start with one step.
         --steps 600 1800 --neighbours 0 8
 
 Each ``(steps, neighbours)`` pair trains one U-Net with bench-map's settings (about 3 minutes per
-600 steps on two cores, 50 % more with neighbours).
+600 steps on two cores, 50 % more with neighbours). ``--oracle`` adds, after each learned row, the
+best a perfect per-element choice between the online element and that row's could score
+(:func:`mapdiffusion.bench.map_report.oracle_keep`): what the refinement is worth, apart from the
+choice of where to apply it.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ import torch
 from mapdiffusion.bench import map_methods as mm
 from mapdiffusion.bench.map_bench import BenchConfig, choose_t_trunc
 from mapdiffusion.bench.map_data import build_patch_set, simulate, training_draws
-from mapdiffusion.bench.map_report import coverage, score, spearman
+from mapdiffusion.bench.map_report import coverage, oracle_keep, score, spearman
 from mapdiffusion.data import discover_scenes, split_scenes
 from mapdiffusion.denoisers.trust import smooth_linear
 from mapdiffusion.evaluation.baselines import Baseline, apply_baseline, tune_baseline
@@ -121,6 +124,12 @@ def main() -> None:
         default=["length"],
         choices=["length", "point"],
         help="λ in m³ or per point",
+    )
+    parser.add_argument(
+        "--oracle",
+        action="store_true",
+        help="after each learned row, its oracle-keep row: per element the nearer of the online element "
+        "and the row's (reads the ground truth: the bound of a perfect keep-or-refine choice)",
     )
     args = parser.parse_args()
     cfg = BenchConfig()
@@ -252,8 +261,9 @@ def main() -> None:
         model, seconds = trained[key]
 
         picked: dict = {}  # per condition: shares of each candidate, and (trust) the spread
+        outputs: dict = {}  # per condition (id of its simulation): the row's map, for --oracle
 
-        def refined(sim, model=model, method=method, picked=picked, post=post):
+        def refined(sim, model=model, method=method, picked=picked, post=post, outputs=outputs):
             choices: list = []
             out = mm.refine_set(
                 model,
@@ -272,6 +282,7 @@ def main() -> None:
                 out = post_smoothed(out, sim.online_mask, smoothing["length"])
             counts = np.bincount(choices, minlength=4) / max(len(choices), 1)
             picked[len(picked)] = ([round(float(c), 3) for c in counts], out, spread)
+            outputs[id(sim)] = out
             return out
 
         row = {**scored(method.name, refined), "train_s": seconds}
@@ -283,6 +294,13 @@ def main() -> None:
             row["spearman"] = spearman(spread[:, :n][valid], err[valid])
             row["coverage_1sigma"], row["coverage_2sigma"] = coverage(spread[:, :n][valid], err[valid])
         rows.append(row)
+        if args.oracle:
+            rows.append(
+                scored(
+                    f"{method.name}/oracle-keep",
+                    lambda sim, outputs=outputs: oracle_keep(outputs[id(sim)], sim.online, val.gt, sim.joint),
+                )
+            )
     print(f"train {len(train)} patches, validation {len(val)} patches ({', '.join(args.hold_out)})")
     heads = [f"{c[0]:g}/{c[1]}" for c in CONDITIONS]
     print(f"{'method':36s} " + " ".join(f"{h:>18s}" for h in heads) + "  moved@0")

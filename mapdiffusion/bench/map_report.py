@@ -77,6 +77,32 @@ def coverage(spread: np.ndarray, err: np.ndarray) -> tuple[float, float]:
     return float((err <= spread).mean()), float((err <= 2 * spread).mean())
 
 
+def oracle_keep(pred: np.ndarray, online: np.ndarray, gt: np.ndarray, joint: np.ndarray) -> np.ndarray:
+    """Per element, whichever of the online element and ``pred``'s lies nearer the truth.
+
+    The nearer one has the lower mean point distance. This is the best that a perfect decision
+    to keep or refine, on top of ``pred``, could score. It reads the ground truth, so it is a
+    diagnostic that bounds what a better choice can gain, never a method. Elements outside
+    ``joint``, and slots beyond the ground truth's ``N``, keep ``pred``.
+
+    Shapes:
+        pred, online ``(B, N', P, 2)`` with ``N' >= N``; gt ``(B, N, P, 2)``; joint ``(B, N)`` bool
+        → like ``pred``.
+    """
+    if pred.shape != online.shape:
+        raise ValueError(f"pred and online must have one shape, got {pred.shape} and {online.shape}")
+    n = gt.shape[1]
+    if pred.ndim != 4 or pred.shape[1] < n or joint.shape != gt.shape[:2]:
+        raise ValueError(
+            f"pred must be (B, N' >= {n}, P, 2) and joint {gt.shape[:2]}, got {pred.shape} and {joint.shape}"
+        )
+    err_pred = np.linalg.norm(pred[:, :n] - gt, axis=-1).mean(-1)
+    err_online = np.linalg.norm(online[:, :n] - gt, axis=-1).mean(-1)
+    keep = np.zeros(pred.shape[:2], bool)
+    keep[:, :n] = joint & (err_online < err_pred)
+    return np.where(keep[..., None, None], online, pred)
+
+
 def _fmt(v, spec=".3f"):
     return "—" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 
