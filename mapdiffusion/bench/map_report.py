@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from mapdiffusion.evaluation.metrics import chamfer_ap, summarize_errors
+from mapdiffusion.evaluation.metrics import chamfer_ap, per_point_l2, summarize_errors
 
 ROW_FIELDS = (
     "split",
@@ -96,10 +96,9 @@ def oracle_keep(pred: np.ndarray, online: np.ndarray, gt: np.ndarray, joint: np.
         raise ValueError(
             f"pred must be (B, N' >= {n}, P, 2) and joint {gt.shape[:2]}, got {pred.shape} and {joint.shape}"
         )
-    err_pred = np.linalg.norm(pred[:, :n] - gt, axis=-1).mean(-1)
-    err_online = np.linalg.norm(online[:, :n] - gt, axis=-1).mean(-1)
     keep = np.zeros(pred.shape[:2], bool)
-    keep[:, :n] = joint & (err_online < err_pred)
+    # the benchmark's own per-element error (NaN outside joint, where the comparison is False)
+    keep[:, :n] = per_point_l2(online[:, :n], gt, joint) < per_point_l2(pred[:, :n], gt, joint)
     return np.where(keep[..., None, None], online, pred)
 
 
