@@ -18,8 +18,16 @@ from mapdiffusion._validation import (
 )
 from mapdiffusion.config import MapDiffusionConfig
 from mapdiffusion.denoisers import build_denoiser
-from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_REFINED, TrustHead, smoothed
+from mapdiffusion.denoisers.trust import (
+    ONLINE,
+    REFINED,
+    SMOOTHED_ONLINE,
+    SMOOTHED_REFINED,
+    TrustHead,
+    smoothed,
+)
 from mapdiffusion.outputs import LossDraws, RefineOutput, SampleOutput
+from mapdiffusion.scene_gate import SceneGate
 from mapdiffusion.schedules import NoiseSchedule, Prediction, Truncation, from_x0
 
 SMOOTHING_GAIN = 16.0
@@ -70,6 +78,16 @@ class MapDiffusion(nn.Module):
                 sigma,
                 sigma * physical,
                 len(self.codec.linear_dims),
+            )
+        self.scene_gate = None
+        if cfg.trust is not None and cfg.trust.scene_gate:
+            if self.codec.name != "cartesian":
+                raise ValueError(
+                    f"TrustConfig.scene_gate reads positions in metres: it needs the cartesian codec, got {self.codec.name!r}"
+                )
+            t = cfg.trust
+            self.scene_gate = SceneGate(
+                threshold=t.gate_threshold, crop=t.gate_crop, border_m=t.gate_border_m
             )
 
         # MapDiffusionConfig.smoothing's learned step, gate SMOOTHING_GAIN·w; w = 0: the identity
@@ -413,6 +431,7 @@ class MapDiffusion(nn.Module):
         context_polylines: torch.Tensor | None = None,
         context_mask: torch.Tensor | None = None,
         refine_elements: torch.Tensor | None = None,
+        scene_gate: bool = True,
     ) -> RefineOutput:
         """Refine an online map by truncated reverse diffusion from ``t_trunc`` to 0.
 
@@ -427,6 +446,9 @@ class MapDiffusion(nn.Module):
                 (see :meth:`loss`), with their ``(B, M, S)`` ``context_mask``.
             refine_elements: ``(B, N)`` bool, refine these elements and return the others bit
                 for bit, in place of the trust head's verdict (for instance an oracle's).
+            scene_gate: apply the trust head's fitted scene gate (``TrustConfig.scene_gate``):
+                a map it judges untruncated gets only the online element or its smoothing, per
+                element as the head prefers. ``False`` ignores the gate.
 
         With a trust head (``MapDiffusionConfig(trust=...)``) the head judges the correction the
         denoiser proposes at the deterministic start: the elements it trusts are refined, the
@@ -466,6 +488,14 @@ class MapDiffusion(nn.Module):
             trust = (1 - torch.softmax(logits, -1)[..., ONLINE]).masked_fill(~element_mask, 0.0)
             spread = torch.exp(log_spread).masked_fill(~(point_mask & element_mask[..., None]), 0.0)
             choice = logits.argmax(-1)
+            if scene_gate and self.scene_gate is not None:
+                closed = ~self.scene_gate.is_open(online, element_mask, point_mask)
+                online_side = ONLINE
+                if logits.shape[-1] > SMOOTHED_ONLINE:
+                    online_side = torch.where(
+                        logits[..., SMOOTHED_ONLINE] > logits[..., ONLINE], SMOOTHED_ONLINE, ONLINE
+                    )
+                choice = torch.where(closed[:, None], online_side, choice)
         if hold is not None:  # the caller's (oracle) verdict: refine these, return the others
             choice = torch.where(hold, REFINED, ONLINE)
         if choice is not None:

@@ -46,7 +46,8 @@ class RefineProgram(nn.Module):
         codec's linear unit (m for Cartesian maps) and 0 at invalid points.
 
     Raises:
-        ValueError: ``num_steps`` outside ``[1, t_trunc]``; in forward, an input of the wrong shape.
+        ValueError: ``num_steps`` outside ``[1, t_trunc]``; a model with a learned smoothing step or
+            a fitted scene gate; in forward, an input of the wrong shape.
         TypeError: a model that is not a MapDiffusion; in forward, a mask that is not bool.
     """
 
@@ -58,6 +59,12 @@ class RefineProgram(nn.Module):
             raise ValueError(
                 "model has MapDiffusionConfig.smoothing > 0 (a learned smoothing step); the exported "
                 "program does not cover it yet: refine such a model with model.refine"
+            )
+        if model.scene_gate is not None and bool(model.scene_gate.fitted):
+            raise ValueError(
+                "model has a fitted scene gate (TrustConfig.scene_gate); the exported program does not "
+                "cover it yet: refine such a model with model.refine (scene_gate=False is what an export "
+                "would compute)"
             )
         self.model = model
         grid = [int(t) for t in model.truncation.inference_timesteps(num_steps)]

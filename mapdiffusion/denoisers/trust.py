@@ -78,6 +78,13 @@ class TrustConfig:
             --quality`` never picked the refinement (validation L2 1.405 against 1.262 m).
             ``"shared"``: the spread is that auxiliary one, read from the choice's point features,
             raw coordinates included (checkpoints written before this option).
+        scene_gate: add a :class:`~mapdiffusion.scene_gate.SceneGate` (Cartesian maps in metres):
+            where it judges a whole map untruncated, every element keeps the online side of the
+            head's choice. Fitted after training (:func:`~mapdiffusion.scene_gate.fit_scene_gate`);
+            until then it is open everywhere.
+        gate_threshold: the gate opens above this probability that the map is truncated.
+        gate_crop: the mapper's crop ``((xmin, xmax), (ymin, ymax))`` (m); ends within
+            ``gate_border_m`` of its edge are clipped, not cut, and the gate does not read them.
     """
 
     hidden_dim: int = 64
@@ -85,6 +92,10 @@ class TrustConfig:
     smoothing_unit: str = "length"
     geometry: bool = True
     spread_inputs: str = "invariant"
+    scene_gate: bool = False
+    gate_threshold: float = 0.5
+    gate_crop: tuple[tuple[float, float], tuple[float, float]] = ((-30.0, 30.0), (-15.0, 15.0))
+    gate_border_m: float = 1.0
 
     def __post_init__(self) -> None:
         if self.hidden_dim < 1:
@@ -95,6 +106,19 @@ class TrustConfig:
             raise ValueError(f"smoothing_unit must be one of {SMOOTHING_UNITS}, got {self.smoothing_unit!r}")
         if self.spread_inputs not in SPREAD_INPUTS:
             raise ValueError(f"spread_inputs must be one of {SPREAD_INPUTS}, got {self.spread_inputs!r}")
+        if not 0.0 < float(self.gate_threshold) < 1.0:
+            raise ValueError(f"gate_threshold must lie in (0, 1), got {self.gate_threshold!r}")
+        try:  # a JSON round trip gives lists
+            crop = tuple((float(lo), float(hi)) for lo, hi in self.gate_crop)
+        except (TypeError, ValueError):
+            crop = ()
+        if len(crop) != 2 or not all(lo < hi for lo, hi in crop):
+            raise ValueError(
+                f"gate_crop must be ((xmin, xmax), (ymin, ymax)) with min < max, got {self.gate_crop!r}"
+            )
+        object.__setattr__(self, "gate_crop", crop)
+        if not float(self.gate_border_m) >= 0.0:
+            raise ValueError(f"gate_border_m must be >= 0, got {self.gate_border_m!r}")
 
     @property
     def num_candidates(self) -> int:
