@@ -55,9 +55,15 @@ METHODS = (
 )
 
 
-QUALITY_METHODS = (mm.LearnedMethod("transformer+neighbours+trust", "transformer", neighbours=8, trust=True),)
+QUALITY_METHODS = (
+    mm.LearnedMethod(
+        "transformer+neighbours+trust+gate", "transformer", neighbours=8, trust=True, scene_gate=True
+    ),
+)
 """The refiner of the quality run: the Transformer reading its 8 nearest points on other elements,
-with a trust head that picks per element the online element, its refinement or either smoothed."""
+with a trust head that picks per element the online element, its refinement or either smoothed, and
+a scene gate that keeps the online side of that choice on maps it judges untruncated. The run also
+scores the same model with its gate off (the method's name without ``+gate``)."""
 
 
 @dataclass(frozen=True)
@@ -111,6 +117,11 @@ class BenchConfig:
     @classmethod
     def quality(cls) -> BenchConfig:
         return cls(train_steps=3600, ablation_steps=3600, num_draws=8, methods=QUALITY_METHODS)
+
+
+def _without_gate(method: mm.LearnedMethod) -> mm.LearnedMethod:
+    name = method.name.removesuffix("+gate") if method.name.endswith("+gate") else f"{method.name}:no-gate"
+    return replace(method, name=name, scene_gate=False)
 
 
 def _scores_spread(method: mm.LearnedMethod) -> bool:
@@ -285,7 +296,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
 
     smoothing = mm.choose_smoothing(tune.online[:, :n], tune_set.gt, tune.joint)
     log.info("trust heads' smoothing λ tuned on train: %g", smoothing)
-    models, progress = {}, _progress()
+    models, progress, gate_set = {}, _progress(), None
     for method in cfg.methods:
         model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth, smoothing)
         mm.train_model(
@@ -302,6 +313,9 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
             deterministic_fraction=cfg.deterministic_fraction,
         )
         _spread_stage(model, method, train, online, joint, cfg, progress)
+        if method.trust and method.scene_gate:
+            gate_set = gate_set or mm.gate_training_set(train, seed=cfg.seed)
+            mm.fit_gate(model, gate_set, cfg.seed)
         models[method] = model
     # the ablation: the best core on a validation draw of the *training* patches, as a plain regressor
     val = simulate(
@@ -334,7 +348,11 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         model, ablation, train, online, joint, cfg.ablation_steps, cfg.batch_size, cfg.lr, cfg.seed, progress
     )
     _spread_stage(model, ablation, train, online, joint, cfg, progress)
+    if ablation.trust and ablation.scene_gate:
+        mm.fit_gate(model, gate_set, cfg.seed)
     models[ablation] = model
+    for method in [m for m in models if m.scene_gate and not m.regression]:  # the same model, gate off
+        models[_without_gate(method)] = models[method]
 
     rows = evaluate("test", test, models, baselines, t_trunc, cfg, seed=10_000)
     if extra is not None:

@@ -41,6 +41,8 @@ class LearnedMethod:
         tangent_weight: ``MapDiffusion.loss(tangent_weight=...)``.
         smoothing: ``MapDiffusionConfig.smoothing``, the ``λ`` (m³) of the learned smoothing step
             after the denoiser (0: none).
+        scene_gate: with ``trust``, a scene gate (``TrustConfig.scene_gate``) fitted after
+            training (:func:`fit_gate`) and applied by :func:`refine_set`.
     """
 
     name: str
@@ -53,6 +55,7 @@ class LearnedMethod:
     trust: bool = False
     tangent_weight: float = 0.0
     smoothing: float = 0.0
+    scene_gate: bool = False
 
 
 SMOOTHING_GRID = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)
@@ -108,7 +111,11 @@ def build_model(
         ),
         t_trunc=t_trunc,
         trust=TrustConfig(
-            hidden_dim=hidden_dim, smoothing=smoothing, smoothing_unit=smoothing_unit, geometry=geometry
+            hidden_dim=hidden_dim,
+            smoothing=smoothing,
+            smoothing_unit=smoothing_unit,
+            geometry=geometry,
+            scene_gate=method.scene_gate,
         )
         if method.trust
         else None,
@@ -237,6 +244,54 @@ def train_model(
     return losses
 
 
+GATE_DRAWS = 6
+"""Online maps per training patch that the scene gate is fitted on."""
+GATE_CLEAN_FRACTION = 0.15
+"""Their share of correct maps; the rest draw one of six conditions (each component alone, or all)
+at a severity ~U(0.25, 2), with false positives as in evaluation (chosen on place-held-out validation)."""
+
+
+def gate_training_set(
+    patches: PatchSet, num_draws: int = GATE_DRAWS, seed: int = 0, clean_fraction: float = GATE_CLEAN_FRACTION
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scene-gate features of ``num_draws`` online maps per patch, and whether each is truncated
+    (truncation alone or every component, at a severity above 0): ``(S, NUM_FEATURES)``, ``(S,)``."""
+    from mapdiffusion.evaluation.online_errors import OnlineErrorConfig, simulate_online_map
+    from mapdiffusion.scene_gate import end_gap_features
+
+    rng = np.random.default_rng(seed)
+    conditions = ["offset", "rotation", "bending", "jitter", "truncation", "all"]
+    feats, truncated = [], []
+    for _ in range(num_draws):
+        for b in range(len(patches)):
+            severity = 0.0 if rng.random() < clean_fraction else float(rng.uniform(0.25, 2.0))
+            component = str(rng.choice(conditions))
+            config = OnlineErrorConfig(severity=severity, false_positive_rate=0.5)
+            online, mask, _ = simulate_online_map(
+                patches.gt[b], patches.mask[b], config, rng=int(rng.integers(2**31)), component=component
+            )
+            feats.append(
+                end_gap_features(
+                    torch.as_tensor(online[None], dtype=torch.float32), torch.as_tensor(mask[None])
+                )
+            )
+            truncated.append(severity > 0 and component in ("truncation", "all"))
+    return torch.cat(feats), torch.tensor(truncated)
+
+
+def fit_gate(model: MapDiffusion, gate_set: tuple[torch.Tensor, torch.Tensor], seed: int = 0) -> None:
+    """Fit ``model``'s scene gate on :func:`gate_training_set`'s maps (it reads no denoiser)."""
+    from mapdiffusion.scene_gate import fit_scene_gate
+
+    start = time.perf_counter()
+    losses = fit_scene_gate(model.scene_gate, *gate_set, seed=seed)
+    log.info(
+        "scene gate fitted in %.0f s, final losses %s",
+        time.perf_counter() - start,
+        [round(x, 4) for x in losses],
+    )
+
+
 SPREAD_LR_FACTOR = 3.0
 """The spread stage's peak learning rate, as a multiple of the training's (chosen on place-held-out validation)."""
 
@@ -352,7 +407,9 @@ def refine_set(
     spread = np.zeros(online.shape[:-1], np.float32)
     gen = torch.Generator().manual_seed(seed)
     for sl, n, x, kw in _batch_inputs(method, patches, online, online_mask, classes, batch_size):
-        res = model.refine(x, num_steps=num_steps, start=start, generator=gen, **kw)
+        res = model.refine(
+            x, num_steps=num_steps, start=start, generator=gen, scene_gate=method.scene_gate, **kw
+        )
         out[sl, :n] = res.refined.numpy()
         if with_spread:
             spread[sl, :n] = res.spread.numpy()

@@ -205,3 +205,27 @@ def test_the_spread_stage_runs_for_the_refiners_with_a_spread_row_and_not_for_th
         None,
     )
     assert fitted == ["t"]
+
+
+def test_the_gate_is_fitted_on_labelled_draws_and_refine_set_applies_it_only_when_asked():
+    patches = _patches_with_agents()
+    feats, truncated = mm.gate_training_set(patches, num_draws=8, seed=0)
+    assert feats.shape == (24, 11) and truncated.shape == (24,) and truncated.any() and not truncated.all()
+    gated = mm.LearnedMethod("t+gate", "unet1d", trust=True, scene_gate=True)
+    model = mm.build_model(gated, 5, 16, 1, smoothing=3.0)
+    assert model.scene_gate is not None and not bool(model.scene_gate.fitted)
+    mm.fit_gate(model, (feats, truncated))
+    assert bool(model.scene_gate.fitted)
+    with torch.no_grad():  # a head that refines everything
+        model.trust.choice.weight.zero_()
+        model.trust.choice.bias.fill_(0.0)
+        model.trust.choice.bias[1] = 50.0
+        for p in model.denoiser.parameters():
+            if p.abs().max() == 0:
+                p.normal_(0, 0.05)
+    model.scene_gate.threshold = 1.0 - 1e-9  # closed on every map
+    online = patches.gt + 0.3
+    args = (patches, online, patches.mask, patches.classes, "deterministic", 1)
+    np.testing.assert_array_equal(mm.refine_set(model, gated, *args), online)
+    assert not np.allclose(mm.refine_set(model, map_bench._without_gate(gated), *args), online)
+    assert map_bench._without_gate(gated).name == "t" and not map_bench._without_gate(gated).scene_gate
