@@ -18,16 +18,9 @@ from mapdiffusion._validation import (
 )
 from mapdiffusion.config import MapDiffusionConfig
 from mapdiffusion.denoisers import build_denoiser
-from mapdiffusion.denoisers.trust import (
-    ONLINE,
-    REFINED,
-    SMOOTHED_ONLINE,
-    SMOOTHED_REFINED,
-    TrustHead,
-    smoothed,
-)
+from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_REFINED, TrustHead, smoothed
 from mapdiffusion.outputs import LossDraws, RefineOutput, SampleOutput
-from mapdiffusion.scene_gate import SceneGate
+from mapdiffusion.scene_gate import build_scene_gate
 from mapdiffusion.schedules import NoiseSchedule, Prediction, Truncation, from_x0
 
 SMOOTHING_GAIN = 16.0
@@ -79,16 +72,7 @@ class MapDiffusion(nn.Module):
                 sigma * physical,
                 len(self.codec.linear_dims),
             )
-        self.scene_gate = None
-        if cfg.trust is not None and cfg.trust.scene_gate:
-            if self.codec.name != "cartesian":
-                raise ValueError(
-                    f"TrustConfig.scene_gate reads positions in metres: it needs the cartesian codec, got {self.codec.name!r}"
-                )
-            t = cfg.trust
-            self.scene_gate = SceneGate(
-                threshold=t.gate_threshold, crop=t.gate_crop, border_m=t.gate_border_m
-            )
+        self.scene_gate = build_scene_gate(cfg.trust, self.codec.name)
 
         # MapDiffusionConfig.smoothing's learned step, gate SMOOTHING_GAIN·w; w = 0: the identity
         self.smoothing_weight = nn.Parameter(torch.zeros(())) if cfg.smoothing > 0 else None
@@ -446,9 +430,8 @@ class MapDiffusion(nn.Module):
                 (see :meth:`loss`), with their ``(B, M, S)`` ``context_mask``.
             refine_elements: ``(B, N)`` bool, refine these elements and return the others bit
                 for bit, in place of the trust head's verdict (for instance an oracle's).
-            scene_gate: apply the trust head's fitted scene gate (``TrustConfig.scene_gate``):
-                a map it judges untruncated gets only the online element or its smoothing, per
-                element as the head prefers. ``False`` ignores the gate.
+            scene_gate: apply the fitted scene gate (``TrustConfig.scene_gate``,
+                :meth:`~mapdiffusion.scene_gate.SceneGate.gate`); ``False`` ignores it.
 
         With a trust head (``MapDiffusionConfig(trust=...)``) the head judges the correction the
         denoiser proposes at the deterministic start: the elements it trusts are refined, the
@@ -489,13 +472,7 @@ class MapDiffusion(nn.Module):
             spread = torch.exp(log_spread).masked_fill(~(point_mask & element_mask[..., None]), 0.0)
             choice = logits.argmax(-1)
             if scene_gate and self.scene_gate is not None:
-                closed = ~self.scene_gate.is_open(online, element_mask, point_mask)
-                online_side = ONLINE
-                if logits.shape[-1] > SMOOTHED_ONLINE:
-                    online_side = torch.where(
-                        logits[..., SMOOTHED_ONLINE] > logits[..., ONLINE], SMOOTHED_ONLINE, ONLINE
-                    )
-                choice = torch.where(closed[:, None], online_side, choice)
+                choice = self.scene_gate.gate(choice, logits, online, element_mask, point_mask)
         if hold is not None:  # the caller's (oracle) verdict: refine these, return the others
             choice = torch.where(hold, REFINED, ONLINE)
         if choice is not None:

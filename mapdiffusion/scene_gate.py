@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from mapdiffusion._validation import check_mask
+from mapdiffusion.denoisers.trust import ONLINE, SMOOTHED_ONLINE
 
 GAP_BINS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
 """Upper edges (m) of the gap histogram; gaps beyond the last fall in one more bin."""
@@ -142,6 +143,32 @@ class SceneGate(nn.Module):
         if not bool(self.fitted):
             return torch.ones(points.shape[0], dtype=torch.bool, device=points.device)
         return self.probability(points, element_mask, point_mask) > self.threshold
+
+    def gate(self, choice, logits, points, element_mask, point_mask=None) -> torch.Tensor:
+        """The trust head's ``choice (B, N)``, with every element of a map the gate keeps shut
+        limited to the online side (the online element, or its smoothing where the head's
+        ``logits (B, N, C)`` rate that higher)."""
+        closed = ~self.is_open(points, element_mask, point_mask)
+        online_side = torch.full_like(choice, ONLINE)
+        if logits.shape[-1] > SMOOTHED_ONLINE:
+            smoother = logits[..., SMOOTHED_ONLINE] > logits[..., ONLINE]
+            online_side = torch.where(smoother, SMOOTHED_ONLINE, online_side)
+        return torch.where(closed[:, None], online_side, choice)
+
+
+def build_scene_gate(trust, codec_name: str) -> SceneGate | None:
+    """The gate a ``TrustConfig`` asks for (None without one).
+
+    Raises:
+        ValueError: a gate on a codec other than ``cartesian`` (it reads positions in metres).
+    """
+    if trust is None or not trust.scene_gate:
+        return None
+    if codec_name != "cartesian":
+        raise ValueError(
+            f"TrustConfig.scene_gate reads positions in metres: it needs the cartesian codec, got {codec_name!r}"
+        )
+    return SceneGate(threshold=trust.gate_threshold, crop=trust.gate_crop, border_m=trust.gate_border_m)
 
 
 def fit_scene_gate(
