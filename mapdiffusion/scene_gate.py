@@ -60,6 +60,8 @@ def end_gap_features(
     if point_mask is None:
         point_mask = torch.ones(b, n, p, dtype=torch.bool, device=points.device)
     point_mask = check_mask("point_mask", point_mask, (b, n, p), "(B, N, P)", points.device)
+    if n == 0:
+        return torch.zeros(b, NUM_FEATURES, device=points.device)
     xy = points[..., :2].float()
     valid = point_mask & element_mask[..., None]
     has = valid.any(-1)

@@ -70,6 +70,7 @@ def test_a_map_of_one_element_has_zero_features():
     pts = torch.tensor(_chain(0.0, n=2), dtype=torch.float32)[None]
     mask = torch.tensor([[True, False]])
     assert (end_gap_features(pts, mask) == 0).all()
+    assert end_gap_features(torch.zeros(2, 0, 5, 2), torch.zeros(2, 0, dtype=torch.bool)).shape == (2, 11)
 
 
 def test_features_match_a_brute_force_count():
