@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from mapdiffusion._validation import check_mask
-from mapdiffusion.denoisers.trust import ONLINE, SMOOTHED_ONLINE
+from mapdiffusion.denoisers.trust import ONLINE, SMOOTHED_ONLINE, TrustConfig
 
 GAP_BINS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
 """Upper edges (m) of the gap histogram; gaps beyond the last fall in one more bin."""
@@ -36,13 +36,14 @@ NUM_FEATURES = len(GAP_BINS) + 1 + 3
 _TOUCH_M = 0.5  # an end this close to any point of another element touches it
 _MEDIAN_CAP_M = 50.0
 _NO_NEIGHBOUR_M = 1e3  # the gap of an end with no other element in the map
+_CROP = TrustConfig.gate_crop  # the online-mapping crop (mapdiffusion.evaluation's DEFAULT_CROP)
 
 
 def end_gap_features(
     points: torch.Tensor,
     element_mask: torch.Tensor,
     point_mask: torch.Tensor | None = None,
-    crop: tuple[tuple[float, float], tuple[float, float]] = ((-30.0, 30.0), (-15.0, 15.0)),
+    crop: tuple[tuple[float, float], tuple[float, float]] = _CROP,
     border_m: float = 1.0,
 ) -> torch.Tensor:
     """The gate's pooled features of each map: ``(B, N, P, D ≥ 2)`` → ``(B, NUM_FEATURES)``.
@@ -118,7 +119,7 @@ class SceneGate(nn.Module):
         hidden_dim: int = 32,
         members: int = 3,
         threshold: float = 0.5,
-        crop: tuple[tuple[float, float], tuple[float, float]] = ((-30.0, 30.0), (-15.0, 15.0)),
+        crop: tuple[tuple[float, float], tuple[float, float]] = _CROP,
         border_m: float = 1.0,
     ) -> None:
         super().__init__()

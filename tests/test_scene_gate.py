@@ -168,6 +168,12 @@ def test_a_fitted_gate_survives_save_and_load(tmp_path):
     torch.testing.assert_close(loaded.scene_gate.probability(online, mask), gate.probability(online, mask))
 
 
+def test_the_gate_reads_the_crop_the_error_simulator_uses():
+    from mapdiffusion.evaluation import DEFAULT_CROP
+
+    assert TrustConfig().gate_crop == DEFAULT_CROP and SceneGate().crop == DEFAULT_CROP
+
+
 def test_bad_gate_settings_and_labels_are_refused():
     with pytest.raises(ValueError, match="cartesian codec"):
         MapDiffusion(

@@ -94,6 +94,7 @@ class TrustConfig:
     spread_inputs: str = "invariant"
     scene_gate: bool = False
     gate_threshold: float = 0.5
+    # the online-mapping crop, mapdiffusion.evaluation's DEFAULT_CROP (not imported: the core stays light)
     gate_crop: tuple[tuple[float, float], tuple[float, float]] = ((-30.0, 30.0), (-15.0, 15.0))
     gate_border_m: float = 1.0
 
