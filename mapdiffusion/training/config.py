@@ -30,6 +30,7 @@ class ModelSpec:
     trust: bool = True
     smoothing: float = 1.0
     loss_reduction: str = "mean"
+    scene_gate: bool = True
 
     def build(self) -> MapDiffusionConfig:
         """The :class:`~mapdiffusion.MapDiffusionConfig` of this spec (Cartesian 2-D points)."""
@@ -49,7 +50,11 @@ class ModelSpec:
             ),
             t_trunc=self.t_trunc,
             loss_reduction=self.loss_reduction,
-            trust=TrustConfig(hidden_dim=self.hidden_dim, smoothing=self.smoothing) if self.trust else None,
+            trust=(
+                TrustConfig(hidden_dim=self.hidden_dim, smoothing=self.smoothing, scene_gate=self.scene_gate)
+                if self.trust
+                else None
+            ),
         )
 
 
@@ -200,6 +205,7 @@ FIELD_DOCS = {
     "model.trust": "build the trust head (refine only what it trusts; per-point spread in m)",
     "model.smoothing": "smoothing lambda (m^3, per length as a cubic smoothing spline) of the trust head's smoothed candidates",
     "model.loss_reduction": "'mean' over valid points or 'sum' per scene (see MapDiffusionConfig)",
+    "model.scene_gate": "with model.trust: add the scene gate (keeps the online side of the head's choice on maps it judges untruncated), fitted after training on the data folder's simulated maps; a paired-file run leaves it unfitted (open)",
     "data.root": "(a) a data folder of any layout the readers know; online maps are simulated",
     "data.online": "(b) an online result file (MapTR nuscmap_results.json / StreamMapNet submission_vector.json)",
     "data.ground_truth": "(b) the matching ground truth: the same layout, or MapTR's GT file ({'GTs': ...})",

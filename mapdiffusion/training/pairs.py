@@ -33,6 +33,9 @@ class TrainingPairs:
     Shapes:
         online, gt ``(S, N, P, 2)`` float32 (m); mask ``(S, N)`` bool (valid in both);
         classes ``(S, N)`` int64; groups ``(S,)`` str, the scene or sample each row comes from.
+
+    ``patches``: the ground-truth patches of a data folder's rows (its ``PatchSet``, the scenes of
+    ``groups`` only), from which the scene gate draws maps of known truncation; None for paired files.
     """
 
     online: np.ndarray
@@ -41,11 +44,15 @@ class TrainingPairs:
     classes: np.ndarray
     groups: np.ndarray
     report: dict
+    patches: object | None = None
 
     def __len__(self) -> int:
         return len(self.online)
 
     def subset(self, index: np.ndarray) -> TrainingPairs:
+        patches = self.patches
+        if patches is not None:  # the patches of the scenes the rows keep
+            patches = patches.subset(np.flatnonzero(np.isin(patches.scenes.astype(str), self.groups[index])))
         return TrainingPairs(
             self.online[index],
             self.gt[index],
@@ -53,6 +60,7 @@ class TrainingPairs:
             self.classes[index],
             self.groups[index],
             self.report,
+            patches,
         )
 
     def split(self, val_fraction: float, seed: int) -> tuple[TrainingPairs, TrainingPairs | None]:
@@ -92,6 +100,7 @@ def pairs_from_folder(spec: DataSpec, cache_dir: str | Path, seed: int = 0) -> T
         classes=np.tile(patches.classes, (reps, 1)),
         groups=np.tile(patches.scenes.astype(str), reps),
         report=report,
+        patches=patches,
     )
 
 

@@ -16,6 +16,11 @@
   end: the head's spread alone, at 3× the learning rate, with everything else frozen (as
   :func:`~mapdiffusion.bench.map_methods.fit_spread` does in ``bench-map``). Its optimiser and
   schedule are saved with the state, so a run stopped inside it resumes bit for bit too.
+* **Scene gate.** With ``model.scene_gate`` the gate is fitted after the last step, on maps the
+  error simulator draws from the training scenes' patches (truncation known), as ``bench-map``
+  fits it (:func:`~mapdiffusion.bench.map_methods.gate_training_set`); the report gives its open
+  rates on the validation scenes. A paired-file run does not know which of its maps are truncated
+  and leaves the gate unfitted, so open everywhere.
 
 The data order is a pure function of ``(seed, epoch)``, so the data position is the step count.
 """
@@ -263,7 +268,7 @@ def train_refiner(
             raise ValueError(
                 f"{state_path} was written on other data or another world size: {state['position']['data']}"
             )
-        model.load_state_dict(state["model"])
+        _load_weights(model, state["model"], state_path)
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         if spread_opt is not None and "spread_optimizer" in state:  # absent: written before the stage
@@ -359,6 +364,8 @@ def train_refiner(
     refiner = out / REFINER_FILE
     if dist.main:
         report = {"train_config": config.to_dict(), "data": train.report, "steps": step}
+        if model.scene_gate is not None:
+            report["scene_gate"] = fit_gate_on_pairs(model, train, val, sched_cfg.seed)
         save_checkpoint(model, refiner, extra=report)
         seconds = time.perf_counter() - started
         (out / "train_report.json").write_text(
@@ -367,6 +374,46 @@ def train_refiner(
         log.info("wrote %s (%d steps, %.0f s)", refiner, step, seconds)
     dist.barrier()
     return TrainResult(step, None, refiner, state_path, metrics)
+
+
+def _load_weights(model: MapDiffusion, weights: dict, path: Path) -> None:
+    """Load a state's weights; one written before the model had a scene gate lacks the gate's,
+    which the loop never trains (it is fitted after the last step)."""
+    missing, unexpected = model.load_state_dict(weights, strict=False)
+    missing = [k for k in missing if not k.startswith("scene_gate.")]
+    if missing or unexpected:
+        raise ValueError(f"{path} does not fit the model: missing {missing}, unexpected {unexpected}")
+
+
+def fit_gate_on_pairs(
+    model: MapDiffusion, train: TrainingPairs, val: TrainingPairs | None, seed: int
+) -> dict:
+    """Fit ``model``'s scene gate on simulated maps of the training scenes' patches and report it:
+    whether it was fitted (and why not), its maps, and its open rates on the validation scenes'
+    truncated and untruncated maps."""
+    from mapdiffusion.bench.map_methods import gate_training_set
+    from mapdiffusion.scene_gate import fit_scene_gate
+
+    if train.patches is None:
+        why = "paired files: which maps are truncated is not known, so the gate stays open"
+        log.info("scene gate not fitted (%s)", why)
+        return {"fitted": False, "why": why}
+    start = time.perf_counter()
+    features, truncated = gate_training_set(train.patches, seed=seed)
+    if bool(truncated.all()) or not bool(truncated.any()):
+        why = f"its {len(truncated)} training maps hold one class only"
+        log.info("scene gate not fitted (%s)", why)
+        return {"fitted": False, "why": why}
+    fit_scene_gate(model.scene_gate, features, truncated, seed=seed)
+    report = {"fitted": True, "maps": len(truncated), "truncated_share": float(truncated.float().mean())}
+    if val is not None and val.patches is not None and len(val.patches):
+        vf, vt = gate_training_set(val.patches, seed=seed + 1)
+        opened = model.scene_gate.probability_of(vf) > model.scene_gate.threshold
+        for name, rows in (("val_open_truncated", vt), ("val_open_untruncated", ~vt)):
+            report[name] = float(opened[rows].float().mean()) if bool(rows.any()) else None
+    report["seconds"] = time.perf_counter() - start
+    log.info("scene gate: %s", report)
+    return report
 
 
 def _agree(received: int | None, dist: _Dist) -> int | None:

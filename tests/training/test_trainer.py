@@ -219,3 +219,38 @@ def test_refine_writes_a_spread_and_refuses_without_a_head(tmp_path):
         refine_result_file(
             tmp_path / "bare.safetensors", on, tmp_path / "o.json", spread=True, progress=False
         )
+
+
+def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_leaves_it_open(tmp_path):
+    from mapdiffusion.bench.map_methods import gate_training_set
+    from mapdiffusion.scene_gate import SceneGate, fit_scene_gate
+    from mapdiffusion.training import DataSpec, pairs_from_folder
+
+    from .test_files_and_pairs import _data_writers
+
+    writers = _data_writers()
+    root = tmp_path / "data"
+    writers.write_womd(root / "womd" / "tfrecord-00000-of-00001_feedc0ffee123456.json.gz")
+    writers.write_scenarionet(root / "nuscenes_mini" / "sd_nuscenes_v1.0-mini_scene-9999.pkl")
+    sets = [f'data.root="{root}"', "data.draws=2", "data.val_fraction=0.5", "schedule.steps=3"]
+    sets += ["schedule.spread_steps=0", *(f"model.{k}={v}" for k, v in TINY.items())]
+    result = train_refiner(load_train_config(None, sets), tmp_path / "run", progress=False)
+    report = json.loads((tmp_path / "run" / "train_report.json").read_text())["scene_gate"]
+    assert report["fitted"] and report["maps"] > 0
+    assert {"val_open_truncated", "val_open_untruncated"} <= set(report)
+    gate = load_checkpoint(result.refiner).scene_gate
+    assert bool(gate.fitted)
+    # the same fit, by hand, on the simulated maps of the training scene alone
+    pairs = pairs_from_folder(DataSpec(root=str(root), draws=2), tmp_path / "cache")
+    train, val = pairs.split(0.5, 0)
+    assert set(train.patches.scenes) == set(train.groups) and not set(val.patches.scenes) & set(train.groups)
+    expected = SceneGate()
+    fit_scene_gate(expected, *gate_training_set(train.patches, seed=0), seed=0)
+    for name, value in expected.state_dict().items():
+        torch.testing.assert_close(gate.state_dict()[name], value)
+
+    cfg = _config(tmp_path, {"trust": True}, {"steps": 3, "spread_steps": 0})
+    files = train_refiner(load_train_config(cfg, []), tmp_path / "files", progress=False)
+    assert not bool(load_checkpoint(files.refiner).scene_gate.fitted)
+    report = json.loads((tmp_path / "files" / "train_report.json").read_text())["scene_gate"]
+    assert report == {"fitted": False, "why": report["why"]} and "paired files" in report["why"]
