@@ -71,6 +71,8 @@ def refine_points(model, values, slot, masks, num_steps: int, start: str, genera
     if start == "noised":
         eps = torch.randn((b, n, p, z.size(-1)), generator=generator, dtype=z.dtype).to(z.device)
         x_start = z + model.noise_scale() * eps.reshape(-1, z.size(-1))[slot]
+    if values.shape[0] == 0:  # no valid point (every element masked): nothing to refine
+        return values.clone(), model.truncation.inference_timesteps(num_steps)
 
     def denoise(xs, t):  # model._x0_hat on the valid points; every element is at the same step
         ab = model.schedule.alpha_bar(t[:1], like=xs[None])[0]

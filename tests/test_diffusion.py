@@ -41,6 +41,17 @@ def test_fresh_refiner_returns_its_input_bit_for_bit(kind, start):
         assert not torch.equal(noised.refined, online)
 
 
+@pytest.mark.parametrize("kind", ["unet1d", "transformer"])
+@pytest.mark.parametrize("start", ["deterministic", "noised"])
+def test_a_map_with_no_valid_element_comes_back_as_given(kind, start):
+    model = _model(kind)
+    online = _map()
+    none = torch.zeros(online.shape[:2], dtype=torch.bool)
+    out = model.refine(online, element_mask=none, num_steps=3, start=start, generator=torch.Generator())
+    assert torch.equal(out.refined, online)
+    assert torch.equal(out.timesteps, model.truncation.inference_timesteps(3))
+
+
 def test_the_denoiser_never_receives_the_target():
     model = _model()
     seen = []
