@@ -68,6 +68,7 @@ class DataSpec:
     draws: int = 8
     clean_fraction: float = 0.1
     max_patches_per_scene: int | None = None
+    max_patches: int | None = 1000
     max_match_m: float = 5.0
     val_fraction: float = 0.1
 
@@ -173,6 +174,7 @@ class TrainConfig:
             ">= 1 or null",
             d.max_patches_per_scene,
         )
+        need(d.max_patches is None or d.max_patches >= 1, "data.max_patches", ">= 1 or null", d.max_patches)
         need(d.max_match_m > 0, "data.max_match_m", "> 0", d.max_match_m)
         need(0 <= d.val_fraction < 1, "data.val_fraction", "in [0, 1)", d.val_fraction)
         need(s.steps >= 3, "schedule.steps", ">= 3", s.steps)
@@ -214,6 +216,7 @@ FIELD_DOCS = {
     "data.draws": "(a) simulated online maps per ground-truth patch",
     "data.clean_fraction": "(a) share of draws left clean, so the refiner learns to leave a correct map alone",
     "data.max_patches_per_scene": "(a) at most this many patches per scene (null: all)",
+    "data.max_patches": "(a) at most this many patches in all, a seeded random subset across the scenes (null: all): the simulator draws about 95 maps a second on 2 cores, so ../shared/data's 15,000 patches x 8 draws would take 20 minutes before the first step",
     "data.max_match_m": "(b) online and ground-truth elements farther apart (Chamfer, m) stay unmatched",
     "data.val_fraction": "share of scenes (a) or samples (b) held out for the validation metric",
     "schedule.steps": "optimiser steps",

@@ -89,10 +89,15 @@ def pairs_from_folder(spec: DataSpec, cache_dir: str | Path, seed: int = 0) -> T
     if not refs:
         raise ValueError(f"data.root {spec.root!r} holds no scene of a layout the readers know")
     patches = build_patch_set(refs, cache_dir, max_patches_per_scene=spec.max_patches_per_scene, seed=seed)
+    available = len(patches)
+    if spec.max_patches is not None and available > spec.max_patches:
+        keep = np.random.default_rng(seed).permutation(available)[: spec.max_patches]
+        patches = patches.subset(np.sort(keep))
     online, joint = training_draws(patches, spec.draws, seed=seed, clean_fraction=spec.clean_fraction)
     reps = spec.draws
     report = {"source": "folder", "scenes": len(refs), "patches": len(patches), "draws": reps}
-    log.info("data: %d scenes, %d patches, %d draws each", len(refs), len(patches), reps)
+    report["patches_available"] = available
+    log.info("data: %d scenes, %d of %d patches, %d draws each", len(refs), len(patches), available, reps)
     return TrainingPairs(
         online=online,
         gt=np.tile(patches.gt, (reps, 1, 1, 1)),

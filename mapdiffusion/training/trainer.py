@@ -157,11 +157,14 @@ def validation_metric(model: MapDiffusion, pairs: TrainingPairs, batch: int = 64
     model.eval()
     dev = next(model.parameters()).device
     err_ref = err_on = count = 0.0
+    order = np.argsort(pairs.mask.sum(1), kind="stable")  # similar element counts, little padding
     for s in range(0, len(pairs), batch):
-        on = torch.as_tensor(pairs.online[s : s + batch], device=dev)
-        gt = torch.as_tensor(pairs.gt[s : s + batch], device=dev)
-        m = torch.as_tensor(pairs.mask[s : s + batch], device=dev)
-        cls = torch.as_tensor(pairs.classes[s : s + batch], device=dev)
+        rows = order[s : s + batch]
+        n = int(np.flatnonzero(pairs.mask[rows].any(0)).max(initial=0)) + 1  # the slots they use
+        on = torch.as_tensor(pairs.online[rows, :n], device=dev)
+        gt = torch.as_tensor(pairs.gt[rows, :n], device=dev)
+        m = torch.as_tensor(pairs.mask[rows, :n], device=dev)
+        cls = torch.as_tensor(pairs.classes[rows, :n], device=dev)
         out = model.refine(on, element_mask=m, element_class=cls).refined
         err_ref += float((out - gt).norm(dim=-1)[m].sum())
         err_on += float((on - gt).norm(dim=-1)[m].sum())
@@ -385,6 +388,17 @@ def _load_weights(model: MapDiffusion, weights: dict, path: Path) -> None:
         raise ValueError(f"{path} does not fit the model: missing {missing}, unexpected {unexpected}")
 
 
+GATE_PATCHES = 650
+"""The scene gate is fitted on at most this many training patches (6 maps each), as many as in
+``bench-map --quality``; a larger folder gives a random subset, so the fit stays a minute or two."""
+
+
+def _at_most(patches, count: int, seed: int):
+    if len(patches) <= count:
+        return patches
+    return patches.subset(np.sort(np.random.default_rng(seed).permutation(len(patches))[:count]))
+
+
 def fit_gate_on_pairs(
     model: MapDiffusion, train: TrainingPairs, val: TrainingPairs | None, seed: int
 ) -> dict:
@@ -399,7 +413,7 @@ def fit_gate_on_pairs(
         log.info("scene gate not fitted (%s)", why)
         return {"fitted": False, "why": why}
     start = time.perf_counter()
-    features, truncated = gate_training_set(train.patches, seed=seed)
+    features, truncated = gate_training_set(_at_most(train.patches, GATE_PATCHES, seed), seed=seed)
     if bool(truncated.all()) or not bool(truncated.any()):
         why = f"its {len(truncated)} training maps hold one class only"
         log.info("scene gate not fitted (%s)", why)
@@ -407,7 +421,7 @@ def fit_gate_on_pairs(
     fit_scene_gate(model.scene_gate, features, truncated, seed=seed)
     report = {"fitted": True, "maps": len(truncated), "truncated_share": float(truncated.float().mean())}
     if val is not None and val.patches is not None and len(val.patches):
-        vf, vt = gate_training_set(val.patches, seed=seed + 1)
+        vf, vt = gate_training_set(_at_most(val.patches, GATE_PATCHES, seed + 1), seed=seed + 1)
         opened = model.scene_gate.probability_of(vf) > model.scene_gate.threshold
         for name, rows in (("val_open_truncated", vt), ("val_open_untruncated", ~vt)):
             report[name] = float(opened[rows].float().mean()) if bool(rows.any()) else None

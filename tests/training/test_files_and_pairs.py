@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from mapdiffusion.data.result_files import (
     ResultFileError,
@@ -138,3 +139,37 @@ def test_pairs_from_a_data_folder(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="holds no scene"):
         pairs_from_folder(DataSpec(root=str(tmp_path / "empty"), draws=1), tmp_path / "cache")
+
+
+def test_a_data_folder_is_capped_at_max_patches_and_the_validation_metric_ignores_padding(tmp_path):
+    from mapdiffusion import MapDiffusion
+    from mapdiffusion.training import load_train_config
+    from mapdiffusion.training.pairs import TrainingPairs
+    from mapdiffusion.training.trainer import validation_metric
+
+    writers = _data_writers()
+    root = tmp_path / "data"
+    writers.write_womd(root / "womd" / "tfrecord-00000-of-00001_feedc0ffee123456.json.gz")
+    writers.write_scenarionet(root / "nuscenes_mini" / "sd_nuscenes_v1.0-mini_scene-9999.pkl")
+    whole = pairs_from_folder(DataSpec(root=str(root), draws=1, max_patches=None), tmp_path / "cache")
+    capped = pairs_from_folder(DataSpec(root=str(root), draws=1, max_patches=3), tmp_path / "cache")
+    assert capped.report["patches_available"] == whole.report["patches"] > 3 == capped.report["patches"]
+    assert len(capped) == 3 and len(capped.patches) == 3
+    # every capped patch is one of the folder's, in the folder's order
+    rows = [int(np.flatnonzero((whole.patches.gt == g).all(axis=(1, 2, 3)))[0]) for g in capped.patches.gt]
+    assert rows == sorted(rows)
+    # the same pairs with ten more empty slots per map score the same
+    model = MapDiffusion(
+        load_train_config(None, ['data.root="x"', "model.hidden_dim=16", "model.trust=false"]).model.build()
+    )
+    with torch.no_grad():
+        for p in model.denoiser.parameters():
+            p.normal_(0, 0.05)
+    pad = lambda a: np.concatenate([a, np.zeros((len(a), 10, *a.shape[2:]), a.dtype)], 1)  # noqa: E731
+    padded = TrainingPairs(
+        *(pad(getattr(whole, f)) for f in ("online", "gt", "mask", "classes")), whole.groups, {}
+    )
+    got, want = validation_metric(model, padded, batch=2), validation_metric(model, whole, batch=2)
+    assert got["val_l2_m"] != got["val_online_l2_m"]
+    for k in want:
+        assert abs(got[k] - want[k]) < 1e-5

@@ -221,7 +221,9 @@ def test_refine_writes_a_spread_and_refuses_without_a_head(tmp_path):
         )
 
 
-def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_leaves_it_open(tmp_path):
+def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_leaves_it_open(
+    tmp_path, monkeypatch
+):
     from mapdiffusion.bench.map_methods import gate_training_set
     from mapdiffusion.scene_gate import SceneGate, fit_scene_gate
     from mapdiffusion.training import DataSpec, pairs_from_folder
@@ -248,6 +250,12 @@ def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_
     fit_scene_gate(expected, *gate_training_set(train.patches, seed=0), seed=0)
     for name, value in expected.state_dict().items():
         torch.testing.assert_close(gate.state_dict()[name], value)
+    # a folder with more patches than GATE_PATCHES fits on that many of them
+    from mapdiffusion.training import trainer
+
+    monkeypatch.setattr(trainer, "GATE_PATCHES", 2)
+    model = load_checkpoint(result.refiner)
+    assert trainer.fit_gate_on_pairs(model, train, None, 0)["maps"] == 2 * 6 < 6 * len(train.patches)
 
     cfg = _config(tmp_path, {"trust": True}, {"steps": 3, "spread_steps": 0})
     files = train_refiner(load_train_config(cfg, []), tmp_path / "files", progress=False)
