@@ -122,7 +122,7 @@ class BenchConfig:
 
 def _without_gate(method: mm.LearnedMethod) -> mm.LearnedMethod:
     name = method.name.removesuffix("+gate") if method.name.endswith("+gate") else f"{method.name}:no-gate"
-    return replace(method, name=name, scene_gate=False)
+    return replace(method, name=name, scene_gate=False, gate_off_view=True)
 
 
 def _scores_spread(method: mm.LearnedMethod) -> bool:
@@ -170,9 +170,11 @@ def _learned_settings(method: mm.LearnedMethod, t_trunc: int, component: str):
 
     The whole grid (deterministic and noised starts at 1, 2 and t_trunc steps) on the severity
     sweep with all components; the default setting (deterministic, 1 step) for each component
-    alone, where the question is only whether the refiner does harm. The ablation has one setting.
+    alone, where the question is only whether the refiner does harm. The ablation, and a gated
+    refiner scored with its gate off (the question there is only what the gate changes), have one
+    setting.
     """
-    if method.regression or component != "all":
+    if method.regression or component != "all" or method.gate_off_view:
         return [("deterministic", 1)]
     steps = sorted({1, 2, t_trunc})
     return [(start, k) for start in ("deterministic", "noised") for k in steps]

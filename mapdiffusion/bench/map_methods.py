@@ -43,6 +43,8 @@ class LearnedMethod:
             after the denoiser (0: none).
         scene_gate: with ``trust``, a scene gate (``TrustConfig.scene_gate``) fitted after
             training (:func:`fit_gate`) and applied by :func:`refine_set`.
+        gate_off_view: a gated refiner scored with its gate off (``bench-map --quality``), at
+            the default setting only.
     """
 
     name: str
@@ -56,6 +58,7 @@ class LearnedMethod:
     tangent_weight: float = 0.0
     smoothing: float = 0.0
     scene_gate: bool = False
+    gate_off_view: bool = False
 
 
 SMOOTHING_GRID = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)

@@ -229,3 +229,6 @@ def test_the_gate_is_fitted_on_labelled_draws_and_refine_set_applies_it_only_whe
     np.testing.assert_array_equal(mm.refine_set(model, gated, *args), online)
     assert not np.allclose(mm.refine_set(model, map_bench._without_gate(gated), *args), online)
     assert map_bench._without_gate(gated).name == "t" and not map_bench._without_gate(gated).scene_gate
+    # the gate-off view is scored at the default setting only; the gated refiner on the whole grid
+    assert map_bench._learned_settings(map_bench._without_gate(gated), 5, "all") == [("deterministic", 1)]
+    assert len(map_bench._learned_settings(gated, 5, "all")) == 6
