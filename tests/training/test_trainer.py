@@ -235,7 +235,10 @@ def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_
     writers.write_womd(root / "womd" / "tfrecord-00000-of-00001_feedc0ffee123456.json.gz")
     writers.write_scenarionet(root / "nuscenes_mini" / "sd_nuscenes_v1.0-mini_scene-9999.pkl")
     sets = [f'data.root="{root}"', "data.draws=2", "data.val_fraction=0.5", "schedule.steps=3"]
-    sets += ["schedule.spread_steps=0", *(f"model.{k}={v}" for k, v in TINY.items())]
+    sets += [
+        "schedule.spread_steps=3",
+        *(f"model.{k}={v}" for k, v in TINY.items()),
+    ]  # the stage freezes all but the spread
     result = train_refiner(load_train_config(None, sets), tmp_path / "run", progress=False)
     report = json.loads((tmp_path / "run" / "train_report.json").read_text())["scene_gate"]
     assert report["fitted"] and report["maps"] > 0
