@@ -82,6 +82,7 @@ class ScheduleSpec:
     deterministic_fraction: float = 0.5
     grad_clip: float = 1.0
     flip: bool = True
+    bucket: bool = True
     val_every: int = 200
     checkpoint_every: int = 200
     seed: int = 0
@@ -226,6 +227,7 @@ FIELD_DOCS = {
     "schedule.deterministic_fraction": "share of scenes trained at the deterministic start refine begins from",
     "schedule.grad_clip": "gradient-norm clip",
     "schedule.flip": "mirror scenes left-right with probability 1/2",
+    "schedule.bucket": "batch maps of similar element counts together (less padding; bench-map trains so too)",
     "schedule.val_every": "steps between validation metrics",
     "schedule.checkpoint_every": "steps between checkpoints (also written on SIGTERM / SIGINT and at the end)",
     "schedule.seed": "seed of the data order, the noise and the augmentation",

@@ -103,17 +103,32 @@ def _init_distributed() -> _Dist:
     return _Dist(dist.get_rank(), dist.get_world_size(), device)
 
 
-def _rank_batches(n: int, dist: _Dist, seed: int, epoch: int, batch: int) -> list[np.ndarray]:
-    """Every rank's index list of ``epoch`` (its DistributedSampler), cut into batches."""
+def _rank_batches(
+    n: int, dist: _Dist, seed: int, epoch: int, batch: int, sizes: np.ndarray | None = None
+) -> list[list[np.ndarray]]:
+    """Every rank's index list of ``epoch`` (its DistributedSampler), cut into batches.
+
+    With ``sizes`` (each row's element count) the global order those lists make is sorted by size
+    plus a little noise, cut into global batches of ``world × batch`` rows and the batches shuffled
+    (``schedule.bucket``), so a batch pads to few more slots than its rows use; rank ``r`` takes rows
+    ``[r::world]`` of each, so one process on the ``world×`` batch still sees the same global batches.
+    """
     from torch.utils.data import DistributedSampler
 
-    out = []
+    orders = []
     for r in range(dist.world):
         sampler = DistributedSampler(range(n), num_replicas=dist.world, rank=r, shuffle=True, seed=seed)
         sampler.set_epoch(epoch)
-        idx = np.fromiter(iter(sampler), dtype=np.int64)
-        out.append([idx[s : s + batch] for s in range(0, len(idx), batch)])
-    return out
+        orders.append(np.fromiter(iter(sampler), dtype=np.int64))
+    if sizes is None:
+        return [[idx[s : s + batch] for s in range(0, len(idx), batch)] for idx in orders]
+    order = np.stack(orders, axis=1).reshape(-1)  # rank r's row j at r + world·j
+    rng = np.random.default_rng([seed, epoch])
+    order = order[np.argsort(sizes[order] + 4.0 * rng.random(len(order)), kind="stable")]
+    step = batch * dist.world
+    chunks = [order[s : s + step] for s in range(0, len(order), step)]
+    chunks = [chunks[i] for i in rng.permutation(len(chunks))]
+    return [[c[r :: dist.world] for c in chunks] for r in range(dist.world)]
 
 
 def _steps_per_epoch(n: int, dist: _Dist, batch: int) -> int:
@@ -316,7 +331,8 @@ def train_refiner(
                 frozen = True
             if step // spe != epoch:
                 epoch = step // spe
-                per_rank = _rank_batches(len(train), dist, sched_cfg.seed, epoch, sched_cfg.batch_size)
+                sizes = train.mask.sum(1) if sched_cfg.bucket else None
+                per_rank = _rank_batches(len(train), dist, sched_cfg.seed, epoch, sched_cfg.batch_size, sizes)
             idx = _global_batch(per_rank, step % spe)
             valid = train.mask[idx]
             n = int(np.flatnonzero(valid.any(0)).max(initial=0)) + 1

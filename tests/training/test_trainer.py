@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -265,3 +266,22 @@ def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_
     assert not bool(load_checkpoint(files.refiner).scene_gate.fitted)
     report = json.loads((tmp_path / "files" / "train_report.json").read_text())["scene_gate"]
     assert report == {"fitted": False, "why": report["why"]} and "paired files" in report["why"]
+
+
+def test_bucketed_batches_cover_the_epoch_and_deal_one_process_batches_out_to_the_ranks():
+    from mapdiffusion.training.trainer import _Dist, _global_batch, _rank_batches, _steps_per_epoch
+
+    n, batch = 96, 4
+    sizes = np.random.default_rng(3).integers(1, 60, n)
+    one = _rank_batches(n, _Dist(), 7, 2, 2 * batch, sizes)
+    two = _rank_batches(n, _Dist(rank=0, world=2), 7, 2, batch, sizes)
+    assert len(one[0]) == len(two[0]) == _steps_per_epoch(n, _Dist(rank=0, world=2), batch)
+    for k in range(len(one[0])):
+        assert np.array_equal(_global_batch(two, k), one[0][k])
+    assert sorted(np.concatenate(one[0]).tolist()) == list(range(n))
+    # each batch holds maps of similar size, far more alike than an unbucketed epoch's batches
+    spread = lambda batches: np.mean([np.ptp(sizes[b]) for b in batches])  # noqa: E731
+    assert spread(one[0]) < 0.3 * spread(_rank_batches(n, _Dist(), 7, 2, 2 * batch)[0])
+    assert not np.array_equal(
+        np.concatenate(one[0]), np.concatenate(_rank_batches(n, _Dist(), 7, 3, 8, sizes)[0])
+    )
