@@ -419,8 +419,8 @@ def fit_gate_on_pairs(
     model: MapDiffusion, train: TrainingPairs, val: TrainingPairs | None, seed: int
 ) -> dict:
     """Fit ``model``'s scene gate on simulated maps of the training scenes' patches and report it:
-    whether it was fitted (and why not), its maps, and its open rates on the validation scenes'
-    truncated and untruncated maps."""
+    whether it was fitted (and why not), its maps, its open rates on the validation scenes'
+    truncated and untruncated maps, and the validation metric with the gate (``val_l2_m``)."""
     from mapdiffusion.bench.map_methods import gate_training_set
     from mapdiffusion.scene_gate import fit_scene_gate
 
@@ -441,6 +441,8 @@ def fit_gate_on_pairs(
         opened = model.scene_gate.probability_of(vf) > model.scene_gate.threshold
         for name, rows in (("val_open_truncated", vt), ("val_open_untruncated", ~vt)):
             report[name] = float(opened[rows].float().mean()) if bool(rows.any()) else None
+    if val is not None:  # the metric of the training's last validation, now with the gate
+        report["val_l2_m"] = validation_metric(model, val)["val_l2_m"]
     report["seconds"] = time.perf_counter() - start
     log.info("scene gate: %s", report)
     return report

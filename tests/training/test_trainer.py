@@ -243,7 +243,7 @@ def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_
     result = train_refiner(load_train_config(None, sets), tmp_path / "run", progress=False)
     report = json.loads((tmp_path / "run" / "train_report.json").read_text())["scene_gate"]
     assert report["fitted"] and report["maps"] > 0
-    assert {"val_open_truncated", "val_open_untruncated"} <= set(report)
+    assert {"val_open_truncated", "val_open_untruncated", "val_l2_m"} <= set(report)
     gate = load_checkpoint(result.refiner).scene_gate
     assert bool(gate.fitted)
     # the same fit, by hand, on the simulated maps of the training scene alone
