@@ -76,6 +76,13 @@ class TrainingPairs:
         return self.subset(np.flatnonzero(~val)), self.subset(np.flatnonzero(val))
 
 
+def at_most(patches, count: int, seed: int):
+    """``patches`` (a ``PatchSet``), or a seeded random ``count`` of them in their order."""
+    if len(patches) <= count:
+        return patches
+    return patches.subset(np.sort(np.random.default_rng(seed).permutation(len(patches))[:count]))
+
+
 def pairs_from_folder(spec: DataSpec, cache_dir: str | Path, seed: int = 0) -> TrainingPairs:
     """(a): patches of every scene under ``spec.root`` and ``spec.draws`` simulated online maps each.
 
@@ -90,9 +97,8 @@ def pairs_from_folder(spec: DataSpec, cache_dir: str | Path, seed: int = 0) -> T
         raise ValueError(f"data.root {spec.root!r} holds no scene of a layout the readers know")
     patches = build_patch_set(refs, cache_dir, max_patches_per_scene=spec.max_patches_per_scene, seed=seed)
     available = len(patches)
-    if spec.max_patches is not None and available > spec.max_patches:
-        keep = np.random.default_rng(seed).permutation(available)[: spec.max_patches]
-        patches = patches.subset(np.sort(keep))
+    if spec.max_patches is not None:
+        patches = at_most(patches, spec.max_patches, seed)
     online, joint = training_draws(patches, spec.draws, seed=seed, clean_fraction=spec.clean_fraction)
     reps = spec.draws
     report = {"source": "folder", "scenes": len(refs), "patches": len(patches), "draws": reps}

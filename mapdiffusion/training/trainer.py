@@ -43,7 +43,7 @@ from torch import nn
 from mapdiffusion.checkpoint import save_checkpoint
 from mapdiffusion.diffusion import LossDraws, MapDiffusion
 from mapdiffusion.training.config import TrainConfig
-from mapdiffusion.training.pairs import TrainingPairs, build_pairs
+from mapdiffusion.training.pairs import TrainingPairs, at_most, build_pairs
 
 log = logging.getLogger(__name__)
 
@@ -164,6 +164,11 @@ def _atomic_save(obj: object, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def _used_slots(mask: np.ndarray) -> int:
+    """Element slots a batch ``(B, N)`` uses: up to its last valid one (at least one)."""
+    return int(np.flatnonzero(mask.any(0)).max(initial=0)) + 1
+
+
 @torch.no_grad()
 def validation_metric(model: MapDiffusion, pairs: TrainingPairs, batch: int = 64) -> dict:
     """Mean point distance (m) to the ground truth of the one-step deterministic refinement and of
@@ -175,7 +180,7 @@ def validation_metric(model: MapDiffusion, pairs: TrainingPairs, batch: int = 64
     order = np.argsort(pairs.mask.sum(1), kind="stable")  # similar element counts, little padding
     for s in range(0, len(pairs), batch):
         rows = order[s : s + batch]
-        n = int(np.flatnonzero(pairs.mask[rows].any(0)).max(initial=0)) + 1  # the slots they use
+        n = _used_slots(pairs.mask[rows])
         on = torch.as_tensor(pairs.online[rows, :n], device=dev)
         gt = torch.as_tensor(pairs.gt[rows, :n], device=dev)
         m = torch.as_tensor(pairs.mask[rows, :n], device=dev)
@@ -334,8 +339,7 @@ def train_refiner(
                 sizes = train.mask.sum(1) if sched_cfg.bucket else None
                 per_rank = _rank_batches(len(train), dist, sched_cfg.seed, epoch, sched_cfg.batch_size, sizes)
             idx = _global_batch(per_rank, step % spe)
-            valid = train.mask[idx]
-            n = int(np.flatnonzero(valid.any(0)).max(initial=0)) + 1
+            n = _used_slots(train.mask[idx])
             flip = (
                 torch.rand(len(idx), generator=gen) < 0.5
                 if sched_cfg.flip
@@ -409,12 +413,6 @@ GATE_PATCHES = 650
 ``bench-map --quality``; a larger folder gives a random subset, so the fit stays a minute or two."""
 
 
-def _at_most(patches, count: int, seed: int):
-    if len(patches) <= count:
-        return patches
-    return patches.subset(np.sort(np.random.default_rng(seed).permutation(len(patches))[:count]))
-
-
 def fit_gate_on_pairs(
     model: MapDiffusion, train: TrainingPairs, val: TrainingPairs | None, seed: int
 ) -> dict:
@@ -429,7 +427,7 @@ def fit_gate_on_pairs(
         log.info("scene gate not fitted (%s)", why)
         return {"fitted": False, "why": why}
     start = time.perf_counter()
-    features, truncated = gate_training_set(_at_most(train.patches, GATE_PATCHES, seed), seed=seed)
+    features, truncated = gate_training_set(at_most(train.patches, GATE_PATCHES, seed), seed=seed)
     if bool(truncated.all()) or not bool(truncated.any()):
         why = f"its {len(truncated)} training maps hold one class only"
         log.info("scene gate not fitted (%s)", why)
@@ -437,7 +435,7 @@ def fit_gate_on_pairs(
     fit_scene_gate(model.scene_gate, features, truncated, seed=seed)
     report = {"fitted": True, "maps": len(truncated), "truncated_share": float(truncated.float().mean())}
     if val is not None and val.patches is not None and len(val.patches):
-        vf, vt = gate_training_set(_at_most(val.patches, GATE_PATCHES, seed + 1), seed=seed + 1)
+        vf, vt = gate_training_set(at_most(val.patches, GATE_PATCHES, seed + 1), seed=seed + 1)
         opened = model.scene_gate.probability_of(vf) > model.scene_gate.threshold
         for name, rows in (("val_open_truncated", vt), ("val_open_untruncated", ~vt)):
             report[name] = float(opened[rows].float().mean()) if bool(rows.any()) else None
