@@ -211,9 +211,8 @@ def fit_scene_gate(
                 with torch.no_grad():
                     layer.weight.uniform_(-bound, bound, generator=gen)
                     layer.bias.uniform_(-bound, bound, generator=gen)
-        member.requires_grad_(
-            True
-        )  # whatever a caller froze (train-refiner's spread stage freezes all but the spread)
+        # trainable whatever a caller froze (train-refiner's spread stage freezes all but the spread)
+        member.requires_grad_(True)
         opt = torch.optim.Adam(member.parameters(), lr, weight_decay=1e-4)
         losses = []
         for _ in range(steps):

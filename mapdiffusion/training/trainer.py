@@ -434,12 +434,11 @@ def fit_gate_on_pairs(
         return {"fitted": False, "why": why}
     fit_scene_gate(model.scene_gate, features, truncated, seed=seed)
     report = {"fitted": True, "maps": len(truncated), "truncated_share": float(truncated.float().mean())}
-    if val is not None and val.patches is not None and len(val.patches):
+    if val is not None:  # a folder's held-out scenes: their patches, and the metric with the gate
         vf, vt = gate_training_set(at_most(val.patches, GATE_PATCHES, seed + 1), seed=seed + 1)
         opened = model.scene_gate.probability_of(vf) > model.scene_gate.threshold
         for name, rows in (("val_open_truncated", vt), ("val_open_untruncated", ~vt)):
             report[name] = float(opened[rows].float().mean()) if bool(rows.any()) else None
-    if val is not None:  # the metric of the training's last validation, now with the gate
         report["val_l2_m"] = validation_metric(model, val)["val_l2_m"]
     report["seconds"] = time.perf_counter() - start
     log.info("scene gate: %s", report)
