@@ -18,7 +18,15 @@ from mapdiffusion._validation import (
 )
 from mapdiffusion.config import MapDiffusionConfig
 from mapdiffusion.denoisers import build_denoiser
-from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_REFINED, TrustHead, smoothed
+from mapdiffusion.denoisers.trust import (
+    ONLINE,
+    REFINED,
+    SMOOTHED_ONLINE,
+    SMOOTHED_REFINED,
+    TrustHead,
+    smoothed,
+)
+from mapdiffusion.end_stage import build_end_stage, move_ends
 from mapdiffusion.outputs import LossDraws, RefineOutput, SampleOutput
 from mapdiffusion.scene_gate import build_scene_gate
 from mapdiffusion.schedules import NoiseSchedule, Prediction, Truncation, from_x0
@@ -73,6 +81,7 @@ class MapDiffusion(nn.Module):
                 len(self.codec.linear_dims),
             )
         self.scene_gate = build_scene_gate(cfg.trust, self.codec.name)
+        self.end_stage = build_end_stage(cfg.trust, self.codec.name)
 
         # MapDiffusionConfig.smoothing's learned step, gate SMOOTHING_GAIN·w; w = 0: the identity
         self.smoothing_weight = nn.Parameter(torch.zeros(())) if cfg.smoothing > 0 else None
@@ -370,8 +379,19 @@ class MapDiffusion(nn.Module):
         loss = regret.sum() / span.sum().clamp(min=torch.finfo(x.dtype).tiny)
         lin = list(self.codec.linear_dims)
         if lin:
+            # the map refine returns: the head's choice behind a fitted gate, then a fitted end stage
             choice = logits.detach().argmax(-1)
+            opened = None
+            if self.scene_gate is not None and bool(self.scene_gate.fitted):
+                opened = self.scene_gate.is_open(x, element_mask, point_mask)
+                choice = self.scene_gate.gate(choice, logits.detach(), x, element_mask, point_mask, opened)
             returned = self.codec.apply_refinement(x, z_online, self._pick(cands, choice))
+            if self.end_stage is not None and bool(self.end_stage.fitted):
+                with torch.no_grad():
+                    none = torch.zeros_like(element_mask)
+                    returned = self._end_stage(x, x, z_online, cands, choice, opened, masks, returned, none)[
+                        0
+                    ]
             e2 = ((returned - target_x)[..., lin] ** 2).sum(-1)
             for log_spread in spreads:  # the returned spread, and the auxiliary one (see TrustHead)
                 nll = log_spread + 0.5 * e2 * torch.exp(-2 * log_spread)
@@ -416,6 +436,7 @@ class MapDiffusion(nn.Module):
         context_mask: torch.Tensor | None = None,
         refine_elements: torch.Tensor | None = None,
         scene_gate: bool = True,
+        end_stage: bool = True,
     ) -> RefineOutput:
         """Refine an online map by truncated reverse diffusion from ``t_trunc`` to 0.
 
@@ -431,11 +452,17 @@ class MapDiffusion(nn.Module):
             refine_elements: ``(B, N)`` bool, refine these elements and return the others bit
                 for bit, in place of the trust head's verdict (for instance an oracle's).
             scene_gate: apply the fitted scene gate (``TrustConfig.scene_gate``,
-                :meth:`~mapdiffusion.scene_gate.SceneGate.gate`); ``False`` ignores it.
+                :meth:`~mapdiffusion.scene_gate.SceneGate.gate`); ``False`` ignores it (and a
+                fitted end stage then moves the ends of every map).
+            end_stage: apply the fitted end stage (``TrustConfig.end_stage``); ``False`` ignores it.
 
         With a trust head (``MapDiffusionConfig(trust=...)``) the head judges the correction the
         denoiser proposes at the deterministic start: the elements it trusts are refined, the
         others are shown to the network at their start state at every step and returned exactly.
+        With a fitted end stage (``TrustConfig.end_stage``), on maps the gate opens every element
+        the stage can move is returned as the online side of the head's choice (the online
+        element or its smoothing) with its ends moved (:mod:`mapdiffusion.end_stage`); not with
+        ``refine_elements``.
         """
         x, element_mask, point_mask = self._prepare("online", online, element_mask, point_mask)
         if start not in ("deterministic", "noised"):
@@ -464,7 +491,7 @@ class MapDiffusion(nn.Module):
         if start == "noised":
             eps = torch.randn(z.shape, generator=generator, dtype=z.dtype).to(z.device)
             x_start = z + self.noise_scale() * eps
-        first = trust = spread = choice = None
+        first = trust = spread = choice = opened = None
         if self.trust is not None:
             x0, logits, log_spread = self._judge(z, masks)
             first = x0 if start == "deterministic" else None
@@ -472,7 +499,8 @@ class MapDiffusion(nn.Module):
             spread = torch.exp(log_spread).masked_fill(~(point_mask & element_mask[..., None]), 0.0)
             choice = logits.argmax(-1)
             if scene_gate and self.scene_gate is not None:
-                choice = self.scene_gate.gate(choice, logits, online, element_mask, point_mask)
+                opened = self.scene_gate.is_open(online, element_mask, point_mask)
+                choice = self.scene_gate.gate(choice, logits, online, element_mask, point_mask, opened)
         if hold is not None:  # the caller's (oracle) verdict: refine these, return the others
             choice = torch.where(hold, REFINED, ONLINE)
         if choice is not None:
@@ -480,15 +508,44 @@ class MapDiffusion(nn.Module):
             hold = (choice == REFINED) | (choice == SMOOTHED_REFINED)
         out = self._sample_latent(x_start, num_steps, sampler, eta, generator, masks, hold, first)
         latent = self._smoothing_step(out.sample, point_mask)
+        cands = None
         if choice is not None and self.config.trust is not None:
-            latent = self._pick(self._candidates(z, out.sample, point_mask), choice)
+            cands = self._candidates(z, out.sample, point_mask)
+            latent = self._pick(cands, choice)
         refined = self.codec.apply_refinement(x, z, latent)
         refined = torch.where(point_mask[..., None], refined, online)
-        changed = None
+        changed = moves = None
         if choice is not None:
             changed = choice != ONLINE
             refined = torch.where(changed[..., None, None], refined, online)
-        return RefineOutput(refined, out.timesteps, changed, trust, spread, choice)
+        if (
+            end_stage
+            and cands is not None
+            and refine_elements is None
+            and self.end_stage is not None
+            and bool(self.end_stage.fitted)
+        ):
+            refined, changed, moves = self._end_stage(
+                online, x, z, cands, choice, opened, masks, refined, changed
+            )
+        return RefineOutput(refined, out.timesteps, changed, trust, spread, choice, moves)
+
+    def _end_stage(self, online, x, z, cands, choice, opened, masks, refined, changed):
+        """The fitted end stage on the maps the gate opened (all maps when ``opened`` is None): each
+        element it moves becomes the online side of ``choice`` with its ends moved. Returns
+        ``(refined, changed, moves (B, N, 2))``."""
+        element_mask, point_mask, element_class = masks[0], masks[1], masks[4]
+        moves = self.end_stage.moves(online, element_mask, element_class, point_mask)
+        if opened is not None:
+            moves = moves * opened[:, None, None].to(moves.dtype)
+        smooth = choice >= SMOOTHED_ONLINE
+        base = online
+        if bool(smooth.any()):
+            smoothed_online = self.codec.apply_refinement(x, z, cands[:, :, SMOOTHED_ONLINE])
+            base = torch.where(smooth[..., None, None], smoothed_online, online)
+        moved = (moves != 0).any(-1)
+        refined = torch.where(moved[..., None, None], move_ends(base, moves), refined)
+        return refined, changed | moved, moves
 
     def refine_points(
         self,

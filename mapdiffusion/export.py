@@ -47,7 +47,7 @@ class RefineProgram(nn.Module):
 
     Raises:
         ValueError: ``num_steps`` outside ``[1, t_trunc]``; a model with a learned smoothing step or
-            a fitted scene gate; in forward, an input of the wrong shape.
+            a fitted scene gate or end stage; in forward, an input of the wrong shape.
         TypeError: a model that is not a MapDiffusion; in forward, a mask that is not bool.
     """
 
@@ -64,6 +64,12 @@ class RefineProgram(nn.Module):
             raise ValueError(
                 "model has a fitted scene gate (TrustConfig.scene_gate); the exported program does not "
                 "cover it yet: refine such a model with model.refine (scene_gate=False is what an export "
+                "would compute)"
+            )
+        if model.end_stage is not None and bool(model.end_stage.fitted):
+            raise ValueError(
+                "model has a fitted end stage (TrustConfig.end_stage); the exported program does not "
+                "cover it yet: refine such a model with model.refine (end_stage=False is what an export "
                 "would compute)"
             )
         self.model = model

@@ -45,6 +45,9 @@ class RefineOutput:
     spread: ``(B, N, P)`` the trust head's predicted error ``sqrt(E‖refined - truth‖²)`` of each
         returned point over the codec's linear channels, in their unit (m for Cartesian maps);
         0 at invalid points.
+    end_moves: ``(B, N, 2)`` how far the fitted end stage moved each element's start and end (m,
+        positive extends; :mod:`mapdiffusion.end_stage`), 0 where it moved nothing; ``None``
+        without a fitted end stage.
     ``trust`` and ``spread`` are ``None`` for a model built without a trust head.
     """
 
@@ -54,6 +57,7 @@ class RefineOutput:
     trust: torch.Tensor | None = None
     spread: torch.Tensor | None = None
     choice: torch.Tensor | None = None
+    end_moves: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)

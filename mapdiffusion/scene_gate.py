@@ -147,11 +147,12 @@ class SceneGate(nn.Module):
             return torch.ones(points.shape[0], dtype=torch.bool, device=points.device)
         return self.probability(points, element_mask, point_mask) > self.threshold
 
-    def gate(self, choice, logits, points, element_mask, point_mask=None) -> torch.Tensor:
+    def gate(self, choice, logits, points, element_mask, point_mask=None, opened=None) -> torch.Tensor:
         """The trust head's ``choice (B, N)``, with every element of a map the gate keeps shut
         limited to the online side (the online element, or its smoothing where the head's
-        ``logits (B, N, C)`` rate that higher)."""
-        closed = ~self.is_open(points, element_mask, point_mask)
+        ``logits (B, N, C)`` rate that higher). ``opened``: :meth:`is_open`'s answer, if the
+        caller has it."""
+        closed = ~(self.is_open(points, element_mask, point_mask) if opened is None else opened)
         online_side = torch.full_like(choice, ONLINE)
         if logits.shape[-1] > SMOOTHED_ONLINE:
             smoother = logits[..., SMOOTHED_ONLINE] > logits[..., ONLINE]

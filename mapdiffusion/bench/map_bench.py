@@ -57,13 +57,20 @@ METHODS = (
 
 QUALITY_METHODS = (
     mm.LearnedMethod(
-        "transformer+neighbours+trust+gate", "transformer", neighbours=8, trust=True, scene_gate=True
+        "transformer+neighbours+trust+gate+ends",
+        "transformer",
+        neighbours=8,
+        trust=True,
+        scene_gate=True,
+        end_stage=True,
     ),
 )
 """The refiner of the quality run: the Transformer reading its 8 nearest points on other elements,
-with a trust head that picks per element the online element, its refinement or either smoothed, and
-a scene gate that keeps the online side of that choice on maps it judges untruncated. The run also
-scores the same model with its gate off (the method's name without ``+gate``)."""
+with a trust head that picks per element the online element, its refinement or either smoothed, a
+scene gate that keeps the online side of that choice on maps it judges untruncated, and an end stage
+that, where the gate opens, returns each element's online side with its ends moved. The run also
+scores the same model with its end stage off (the name without ``+ends``) and with both off (the
+name without ``+gate+ends``)."""
 
 
 @dataclass(frozen=True)
@@ -121,8 +128,15 @@ class BenchConfig:
 
 
 def _without_gate(method: mm.LearnedMethod) -> mm.LearnedMethod:
-    name = method.name.removesuffix("+gate") if method.name.endswith("+gate") else f"{method.name}:no-gate"
-    return replace(method, name=name, scene_gate=False, gate_off_view=True)
+    """The same model with its gate off, and so its end stage (which acts where the gate opens)."""
+    name = method.name.removesuffix("+ends")
+    name = name.removesuffix("+gate") if name.endswith("+gate") else f"{name}:no-gate"
+    return replace(method, name=name, scene_gate=False, end_stage=False, view=True)
+
+
+def _without_ends(method: mm.LearnedMethod) -> mm.LearnedMethod:
+    name = method.name.removesuffix("+ends") if method.name.endswith("+ends") else f"{method.name}:no-ends"
+    return replace(method, name=name, end_stage=False, view=True)
 
 
 def _scores_spread(method: mm.LearnedMethod) -> bool:
@@ -174,7 +188,7 @@ def _learned_settings(method: mm.LearnedMethod, t_trunc: int, component: str):
     refiner scored with its gate off (the question there is only what the gate changes), have one
     setting.
     """
-    if method.regression or component != "all" or method.gate_off_view:
+    if method.regression or component != "all" or method.view:
         return [("deterministic", 1)]
     steps = sorted({1, 2, t_trunc})
     return [(start, k) for start in ("deterministic", "noised") for k in steps]
@@ -315,10 +329,11 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
             progress,
             deterministic_fraction=cfg.deterministic_fraction,
         )
-        _spread_stage(model, method, train, online, joint, cfg, progress)
-        if method.trust and method.scene_gate:
-            gate_set = gate_set or mm.gate_training_set(train, seed=cfg.seed)
+        if method.trust and method.scene_gate:  # before the spread stage: it learns the returned map's error
+            ends = any(m.end_stage for m in cfg.methods)
+            gate_set = gate_set or mm.fit_sets(train, seed=cfg.seed, ends=ends)
             mm.fit_gate(model, gate_set, cfg.seed)
+        _spread_stage(model, method, train, online, joint, cfg, progress)
         models[method] = model
     # the ablation: the best core on a validation draw of the *training* patches, as a plain regressor
     val = simulate(
@@ -350,11 +365,13 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
     mm.train_model(
         model, ablation, train, online, joint, cfg.ablation_steps, cfg.batch_size, cfg.lr, cfg.seed, progress
     )
-    _spread_stage(model, ablation, train, online, joint, cfg, progress)
     if ablation.trust and ablation.scene_gate:
         mm.fit_gate(model, gate_set, cfg.seed)
+    _spread_stage(model, ablation, train, online, joint, cfg, progress)
     models[ablation] = model
-    for method in [m for m in models if m.scene_gate and not m.regression]:  # the same model, gate off
+    for method in [m for m in models if m.scene_gate and not m.regression]:  # the same model, views
+        if method.end_stage:
+            models[_without_ends(method)] = models[method]
         models[_without_gate(method)] = models[method]
 
     rows = evaluate("test", test, models, baselines, t_trunc, cfg, seed=10_000)

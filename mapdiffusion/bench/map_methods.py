@@ -43,8 +43,10 @@ class LearnedMethod:
             after the denoiser (0: none).
         scene_gate: with ``trust``, a scene gate (``TrustConfig.scene_gate``) fitted after
             training (:func:`fit_gate`) and applied by :func:`refine_set`.
-        gate_off_view: a gated refiner scored with its gate off (``bench-map --quality``), at
-            the default setting only.
+        end_stage: with ``scene_gate``, an end stage (``TrustConfig.end_stage``) fitted with the
+            gate on the same simulated maps.
+        view: another method's model scored with its gate or its end stage off
+            (``bench-map --quality``), at the default setting only.
     """
 
     name: str
@@ -58,7 +60,8 @@ class LearnedMethod:
     tangent_weight: float = 0.0
     smoothing: float = 0.0
     scene_gate: bool = False
-    gate_off_view: bool = False
+    end_stage: bool = False
+    view: bool = False
 
 
 SMOOTHING_GRID = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)
@@ -119,6 +122,7 @@ def build_model(
             smoothing_unit=smoothing_unit,
             geometry=geometry,
             scene_gate=method.scene_gate,
+            end_stage=method.end_stage,
         )
         if method.trust
         else None,
@@ -254,45 +258,98 @@ GATE_CLEAN_FRACTION = 0.15
 at a severity ~U(0.25, 2), with false positives as in evaluation (chosen on place-held-out validation)."""
 
 
-def gate_training_set(
-    patches: PatchSet, num_draws: int = GATE_DRAWS, seed: int = 0, clean_fraction: float = GATE_CLEAN_FRACTION
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Scene-gate features of ``num_draws`` online maps per patch, and whether each is truncated
-    (truncation alone or every component, at a severity above 0): ``(S, NUM_FEATURES)``, ``(S,)``."""
+@dataclass(frozen=True)
+class FitSets:
+    """What the scene gate and the end stage are fitted on: the gate's features of each simulated
+    map ``(S, NUM_FEATURES)`` and whether it is truncated ``(S,)``; with ends, the end stage's
+    features of every end of every movable ground-truth element ``(E, end_stage.NUM_FEATURES)`` and
+    its ideal move ``(E,)`` (m)."""
+
+    gate_features: torch.Tensor
+    truncated: torch.Tensor
+    end_features: torch.Tensor | None = None
+    end_moves: torch.Tensor | None = None
+
+
+def fit_sets(
+    patches: PatchSet,
+    num_draws: int = GATE_DRAWS,
+    seed: int = 0,
+    clean_fraction: float = GATE_CLEAN_FRACTION,
+    ends: bool = False,
+) -> FitSets:
+    """``num_draws`` online maps per patch under the gate's mixture (truncated: truncation alone or
+    every component, at a severity above 0), simulated once for the gate and, with ``ends``, the
+    end stage."""
+    from mapdiffusion.end_stage import end_features, ideal_end_moves
     from mapdiffusion.evaluation.online_errors import OnlineErrorConfig, simulate_online_map
     from mapdiffusion.scene_gate import end_gap_features
 
     rng = np.random.default_rng(seed)
     conditions = ["offset", "rotation", "bending", "jitter", "truncation", "all"]
-    feats, truncated = [], []
+    feats, truncated, end_feats, end_moves = [], [], [], []
+    n = patches.gt.shape[1]
     for _ in range(num_draws):
         for b in range(len(patches)):
             severity = 0.0 if rng.random() < clean_fraction else float(rng.uniform(0.25, 2.0))
             component = str(rng.choice(conditions))
             config = OnlineErrorConfig(severity=severity, false_positive_rate=0.5)
-            online, mask, _ = simulate_online_map(
+            online, mask, info = simulate_online_map(
                 patches.gt[b], patches.mask[b], config, rng=int(rng.integers(2**31)), component=component
             )
-            feats.append(
-                end_gap_features(
-                    torch.as_tensor(online[None], dtype=torch.float32), torch.as_tensor(mask[None])
-                )
-            )
+            x, m = torch.as_tensor(online[None], dtype=torch.float32), torch.as_tensor(mask[None])
+            feats.append(end_gap_features(x, m))
             truncated.append(severity > 0 and component in ("truncation", "all"))
-    return torch.cat(feats), torch.tensor(truncated)
+            if ends:
+                source = np.clip(info.source_index, 0, None)
+                classes = np.where(mask, patches.classes[b][source], 0)
+                f, ok = end_features(x, m, torch.as_tensor(classes[None]))
+                keep = ok[:, :n] & torch.as_tensor(patches.mask[b][None])
+                gt = torch.as_tensor(patches.gt[b][None], dtype=torch.float32)
+                end_feats.append(f[:, :n][keep].reshape(-1, f.shape[-1]))
+                end_moves.append(ideal_end_moves(x[:, :n], gt)[keep].reshape(-1))
+    if not ends:
+        return FitSets(torch.cat(feats), torch.tensor(truncated))
+    return FitSets(torch.cat(feats), torch.tensor(truncated), torch.cat(end_feats), torch.cat(end_moves))
 
 
-def fit_gate(model: MapDiffusion, gate_set: tuple[torch.Tensor, torch.Tensor], seed: int = 0) -> None:
-    """Fit ``model``'s scene gate on :func:`gate_training_set`'s maps (it reads no denoiser)."""
+def gate_training_set(
+    patches: PatchSet, num_draws: int = GATE_DRAWS, seed: int = 0, clean_fraction: float = GATE_CLEAN_FRACTION
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scene-gate features of ``num_draws`` online maps per patch, and whether each is truncated
+    (:func:`fit_sets` without ends): ``(S, NUM_FEATURES)``, ``(S,)``."""
+    sets = fit_sets(patches, num_draws, seed, clean_fraction)
+    return sets.gate_features, sets.truncated
+
+
+def fit_gate(
+    model: MapDiffusion, gate_set: FitSets | tuple[torch.Tensor, torch.Tensor], seed: int = 0
+) -> None:
+    """Fit ``model``'s scene gate on :func:`fit_sets`'s maps, and its end stage where it has one
+    (neither reads the denoiser)."""
+    from mapdiffusion.end_stage import fit_end_stage
     from mapdiffusion.scene_gate import fit_scene_gate
 
+    if not isinstance(gate_set, FitSets):
+        gate_set = FitSets(*gate_set)
     start = time.perf_counter()
-    losses = fit_scene_gate(model.scene_gate, *gate_set, seed=seed)
+    losses = fit_scene_gate(model.scene_gate, gate_set.gate_features, gate_set.truncated, seed=seed)
     log.info(
         "scene gate fitted in %.0f s, final losses %s",
         time.perf_counter() - start,
         [round(x, 4) for x in losses],
     )
+    if model.end_stage is not None:
+        if gate_set.end_features is None:
+            raise ValueError("the model has an end stage: fit it on fit_sets(..., ends=True)")
+        start = time.perf_counter()
+        losses = fit_end_stage(model.end_stage, gate_set.end_features, gate_set.end_moves, seed=seed)
+        log.info(
+            "end stage fitted on %d ends in %.0f s, final losses %s",
+            len(gate_set.end_moves),
+            time.perf_counter() - start,
+            [round(x, 4) for x in losses],
+        )
 
 
 SPREAD_LR_FACTOR = 3.0
@@ -411,7 +468,13 @@ def refine_set(
     gen = torch.Generator().manual_seed(seed)
     for sl, n, x, kw in _batch_inputs(method, patches, online, online_mask, classes, batch_size):
         res = model.refine(
-            x, num_steps=num_steps, start=start, generator=gen, scene_gate=method.scene_gate, **kw
+            x,
+            num_steps=num_steps,
+            start=start,
+            generator=gen,
+            scene_gate=method.scene_gate,
+            end_stage=method.end_stage,
+            **kw,
         )
         out[sl, :n] = res.refined.numpy()
         if with_spread:

@@ -82,6 +82,10 @@ class TrustConfig:
             where it judges a whole map untruncated, every element keeps the online side of the
             head's choice. Fitted after training (:func:`~mapdiffusion.scene_gate.fit_scene_gate`);
             until then it is open everywhere.
+        end_stage: add an :class:`~mapdiffusion.end_stage.EndStage` (needs ``scene_gate``): where
+            the gate opens, every element it can move is returned as the online side of the
+            head's choice with its ends moved to where the stage puts them. Fitted after training
+            (:func:`~mapdiffusion.end_stage.fit_end_stage`); until then it moves nothing.
         gate_threshold: the gate opens above this probability that the map is truncated.
         gate_crop: the mapper's crop ``((xmin, xmax), (ymin, ymax))`` (m); ends within
             ``gate_border_m`` of its edge are clipped, not cut, and the gate does not read them.
@@ -93,6 +97,7 @@ class TrustConfig:
     geometry: bool = True
     spread_inputs: str = "invariant"
     scene_gate: bool = False
+    end_stage: bool = False
     gate_threshold: float = 0.5
     # the online-mapping crop, mapdiffusion.evaluation's DEFAULT_CROP (not imported: the core stays light)
     gate_crop: tuple[tuple[float, float], tuple[float, float]] = ((-30.0, 30.0), (-15.0, 15.0))
@@ -107,6 +112,8 @@ class TrustConfig:
             raise ValueError(f"smoothing_unit must be one of {SMOOTHING_UNITS}, got {self.smoothing_unit!r}")
         if self.spread_inputs not in SPREAD_INPUTS:
             raise ValueError(f"spread_inputs must be one of {SPREAD_INPUTS}, got {self.spread_inputs!r}")
+        if self.end_stage and not self.scene_gate:
+            raise ValueError("end_stage acts where the scene gate opens: it needs scene_gate=True")
         if not 0.0 < float(self.gate_threshold) < 1.0:
             raise ValueError(f"gate_threshold must lie in (0, 1), got {self.gate_threshold!r}")
         try:  # a JSON round trip gives lists

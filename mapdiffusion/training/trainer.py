@@ -21,6 +21,10 @@
   fits it (:func:`~mapdiffusion.bench.map_methods.gate_training_set`); the report gives its open
   rates on the validation scenes. A paired-file run does not know which of its maps are truncated
   and leaves the gate unfitted, so open everywhere.
+* **End stage.** With ``model.end_stage`` it is fitted with the gate, on the same maps' ends
+  (:func:`~mapdiffusion.bench.map_methods.fit_sets`); a paired-file run leaves it unfitted too (it
+  acts where the gate opens). Unlike ``bench-map``, the spread stage runs before both, so the
+  spread was trained on the maps the head returns without them.
 
 The data order is a pure function of ``(seed, epoch)``, so the data position is the step count.
 """
@@ -400,10 +404,10 @@ def train_refiner(
 
 
 def _load_weights(model: MapDiffusion, weights: dict, path: Path) -> None:
-    """Load a state's weights; one written before the model had a scene gate lacks the gate's,
-    which the loop never trains (it is fitted after the last step)."""
+    """Load a state's weights; one written before the model had a scene gate or an end stage lacks
+    their weights, which the loop never trains (they are fitted after the last step)."""
     missing, unexpected = model.load_state_dict(weights, strict=False)
-    missing = [k for k in missing if not k.startswith("scene_gate.")]
+    missing = [k for k in missing if not k.startswith(("scene_gate.", "end_stage."))]
     if missing or unexpected:
         raise ValueError(f"{path} does not fit the model: missing {missing}, unexpected {unexpected}")
 
@@ -416,10 +420,12 @@ GATE_PATCHES = 650
 def fit_gate_on_pairs(
     model: MapDiffusion, train: TrainingPairs, val: TrainingPairs | None, seed: int
 ) -> dict:
-    """Fit ``model``'s scene gate on simulated maps of the training scenes' patches and report it:
-    whether it was fitted (and why not), its maps, its open rates on the validation scenes'
-    truncated and untruncated maps, and the validation metric with the gate (``val_l2_m``)."""
-    from mapdiffusion.bench.map_methods import gate_training_set
+    """Fit ``model``'s scene gate (and its end stage, on the same maps) on simulated maps of the
+    training scenes' patches and report it: whether it was fitted (and why not), its maps, the ends
+    the end stage was fitted on, its open rates on the validation scenes' truncated and untruncated
+    maps, and the validation metric with the gate and the end stage (``val_l2_m``)."""
+    from mapdiffusion.bench.map_methods import fit_sets, gate_training_set
+    from mapdiffusion.end_stage import fit_end_stage
     from mapdiffusion.scene_gate import fit_scene_gate
 
     if train.patches is None:
@@ -427,13 +433,18 @@ def fit_gate_on_pairs(
         log.info("scene gate not fitted (%s)", why)
         return {"fitted": False, "why": why}
     start = time.perf_counter()
-    features, truncated = gate_training_set(at_most(train.patches, GATE_PATCHES, seed), seed=seed)
+    ends = model.end_stage is not None
+    sets = fit_sets(at_most(train.patches, GATE_PATCHES, seed), seed=seed, ends=ends)
+    truncated = sets.truncated
     if bool(truncated.all()) or not bool(truncated.any()):
         why = f"its {len(truncated)} training maps hold one class only"
         log.info("scene gate not fitted (%s)", why)
         return {"fitted": False, "why": why}
-    fit_scene_gate(model.scene_gate, features, truncated, seed=seed)
+    fit_scene_gate(model.scene_gate, sets.gate_features, truncated, seed=seed)
     report = {"fitted": True, "maps": len(truncated), "truncated_share": float(truncated.float().mean())}
+    if ends and len(sets.end_moves):  # the end stage, on the same maps' ends
+        fit_end_stage(model.end_stage, sets.end_features, sets.end_moves, seed=seed)
+        report["end_stage_ends"] = len(sets.end_moves)
     if val is not None:  # a folder's held-out scenes: their patches, and the metric with the gate
         vf, vt = gate_training_set(at_most(val.patches, GATE_PATCHES, seed + 1), seed=seed + 1)
         opened = model.scene_gate.probability_of(vf) > model.scene_gate.threshold

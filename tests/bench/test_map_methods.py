@@ -232,3 +232,27 @@ def test_the_gate_is_fitted_on_labelled_draws_and_refine_set_applies_it_only_whe
     # the gate-off view is scored at the default setting only; the gated refiner on the whole grid
     assert map_bench._learned_settings(map_bench._without_gate(gated), 5, "all") == [("deterministic", 1)]
     assert len(map_bench._learned_settings(gated, 5, "all")) == 6
+
+
+def test_the_end_stage_is_fitted_on_the_gate_s_maps_and_the_quality_run_scores_its_views():
+    from mapdiffusion.end_stage import NUM_FEATURES
+
+    patches = _patches_with_agents()
+    sets = mm.fit_sets(patches, num_draws=4, seed=0, ends=True)
+    feats, truncated = mm.gate_training_set(patches, num_draws=4, seed=0)
+    assert torch.equal(sets.gate_features, feats) and torch.equal(sets.truncated, truncated)  # the same maps
+    assert sets.end_features.shape == (len(sets.end_moves), NUM_FEATURES) and len(sets.end_moves) > 0
+    method = mm.LearnedMethod("t+gate+ends", "unet1d", trust=True, scene_gate=True, end_stage=True)
+    model = mm.build_model(method, 5, 16, 1, smoothing=3.0)
+    with pytest.raises(ValueError, match="ends=True"):
+        mm.fit_gate(model, (feats, truncated))
+    mm.fit_gate(model, sets)
+    assert bool(model.scene_gate.fitted) and bool(model.end_stage.fitted)
+    online = patches.gt + 0.3
+    args = (patches, online, patches.mask, patches.classes, "deterministic", 1)
+    no_ends = map_bench._without_ends(method)
+    assert no_ends.name == "t+gate" and no_ends.scene_gate and not no_ends.end_stage and no_ends.view
+    no_gate = map_bench._without_gate(method)
+    assert no_gate.name == "t" and not no_gate.scene_gate and not no_gate.end_stage
+    model.scene_gate.threshold = 1e-9  # open on every map: the stage moves ends
+    assert not np.array_equal(mm.refine_set(model, method, *args), mm.refine_set(model, no_ends, *args))

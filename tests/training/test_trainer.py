@@ -225,7 +225,8 @@ def test_refine_writes_a_spread_and_refuses_without_a_head(tmp_path):
 def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_leaves_it_open(
     tmp_path, monkeypatch
 ):
-    from mapdiffusion.bench.map_methods import gate_training_set
+    from mapdiffusion.bench.map_methods import fit_sets, gate_training_set
+    from mapdiffusion.end_stage import EndStage, fit_end_stage
     from mapdiffusion.scene_gate import SceneGate, fit_scene_gate
     from mapdiffusion.training import DataSpec, pairs_from_folder
 
@@ -254,6 +255,14 @@ def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_
     fit_scene_gate(expected, *gate_training_set(train.patches, seed=0), seed=0)
     for name, value in expected.state_dict().items():
         torch.testing.assert_close(gate.state_dict()[name], value)
+    # the end stage, fitted on the same maps' ends
+    stage = load_checkpoint(result.refiner).end_stage
+    sets = fit_sets(train.patches, seed=0, ends=True)
+    assert bool(stage.fitted) and report["end_stage_ends"] == len(sets.end_moves) > 0
+    by_hand = EndStage()
+    fit_end_stage(by_hand, sets.end_features, sets.end_moves, seed=0)
+    for name, value in by_hand.state_dict().items():
+        torch.testing.assert_close(stage.state_dict()[name], value)
     # a folder with more patches than GATE_PATCHES fits on that many of them
     from mapdiffusion.training import trainer
 
@@ -264,6 +273,7 @@ def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_
     cfg = _config(tmp_path, {"trust": True}, {"steps": 3, "spread_steps": 0})
     files = train_refiner(load_train_config(cfg, []), tmp_path / "files", progress=False)
     assert not bool(load_checkpoint(files.refiner).scene_gate.fitted)
+    assert not bool(load_checkpoint(files.refiner).end_stage.fitted)
     report = json.loads((tmp_path / "files" / "train_report.json").read_text())["scene_gate"]
     assert report == {"fitted": False, "why": report["why"]} and "paired files" in report["why"]
 
