@@ -386,16 +386,18 @@ class MapDiffusion(nn.Module):
                 opened = self.scene_gate.is_open(x, element_mask, point_mask)
                 choice = self.scene_gate.gate(choice, logits.detach(), x, element_mask, point_mask, opened)
             returned = self.codec.apply_refinement(x, z_online, self._pick(cands, choice))
+            weights = [pm, pm]  # the returned spread, and the auxiliary one (see TrustHead)
             if self.end_stage is not None and bool(self.end_stage.fitted):
                 with torch.no_grad():
                     none = torch.zeros_like(element_mask)
-                    returned = self._end_stage(x, x, z_online, cands, choice, opened, masks, returned, none)[
-                        0
-                    ]
+                    returned, moved = self._end_stage(
+                        x, x, z_online, cands, choice, opened, masks, returned, none
+                    )[:2]
+                weights[0] = pm * (~moved)[..., None].to(pm.dtype)  # the stage gives the moved ones' spread
             e2 = ((returned - target_x)[..., lin] ** 2).sum(-1)
-            for log_spread in spreads:  # the returned spread, and the auxiliary one (see TrustHead)
+            for log_spread, w in zip(spreads, weights, strict=False):
                 nll = log_spread + 0.5 * e2 * torch.exp(-2 * log_spread)
-                loss = loss + (nll * pm).sum() / pm.sum().clamp(min=1)
+                loss = loss + (nll * w).sum() / w.sum().clamp(min=1)
         return loss
 
     # ------------------------------------------------------------------ inference
@@ -525,17 +527,17 @@ class MapDiffusion(nn.Module):
             and self.end_stage is not None
             and bool(self.end_stage.fitted)
         ):
-            refined, changed, moves = self._end_stage(
-                online, x, z, cands, choice, opened, masks, refined, changed
+            refined, changed, moves, spread = self._end_stage(
+                online, x, z, cands, choice, opened, masks, refined, changed, spread
             )
         return RefineOutput(refined, out.timesteps, changed, trust, spread, choice, moves)
 
-    def _end_stage(self, online, x, z, cands, choice, opened, masks, refined, changed):
+    def _end_stage(self, online, x, z, cands, choice, opened, masks, refined, changed, spread=None):
         """The fitted end stage on the maps the gate opened (all maps when ``opened`` is None): each
-        element it moves becomes the online side of ``choice`` with its ends moved. Returns
-        ``(refined, changed, moves (B, N, 2))``."""
+        element it moves becomes the online side of ``choice`` with its ends moved, and its points'
+        spread the stage's. Returns ``(refined, changed, moves (B, N, 2), spread)``."""
         element_mask, point_mask, element_class = masks[0], masks[1], masks[4]
-        moves = self.end_stage.moves(online, element_mask, element_class, point_mask)
+        moves, end_spread = self.end_stage.moves_and_spread(online, element_mask, element_class, point_mask)
         if opened is not None:
             moves = moves * opened[:, None, None].to(moves.dtype)
         smooth = choice >= SMOOTHED_ONLINE
@@ -545,7 +547,9 @@ class MapDiffusion(nn.Module):
             base = torch.where(smooth[..., None, None], smoothed_online, online)
         moved = (moves != 0).any(-1)
         refined = torch.where(moved[..., None, None], move_ends(base, moves), refined)
-        return refined, changed | moved, moves
+        if spread is not None:
+            spread = torch.where(moved[..., None], end_spread.to(spread.dtype), spread)
+        return refined, changed | moved, moves, spread
 
     def refine_points(
         self,

@@ -292,13 +292,28 @@ def move_ends(points: torch.Tensor, moves: torch.Tensor) -> torch.Tensor:
     return torch.where(still[..., None, None], points, out)
 
 
+def _mlp(hidden_dim: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(NUM_FEATURES, hidden_dim),
+        nn.ReLU(),
+        nn.Linear(hidden_dim, hidden_dim),
+        nn.ReLU(),
+        nn.Linear(hidden_dim, 1),
+    )
+
+
 class EndStage(nn.Module):
-    """``members`` small MLPs on :func:`end_features`; their mean is each end's move (see the module doc).
+    """``members`` small MLPs on :func:`end_features`; their mean is each end's move (see the module
+    doc). As many more (``spread_members``) predict how far off each moved end still is (m, the
+    mean absolute residual of the moves on the maps it was fitted on); a moved element's point a
+    share ``w`` of the way from start to end gets the spread ``c·sqrt((r_s(1 - w))² + (r_e w)²)``,
+    ``c`` (``spread_scale``) set so that 68 % of the fitted ends lie within it.
 
     Shapes:
         ``moves(points (B, N, P, D), element_mask (B, N), element_class (B, N) | None,
         point_mask (B, N, P) | None)`` → ``(B, N, 2)`` (m), 0 for elements it leaves alone and
-        everywhere until :func:`fit_end_stage` ran.
+        everywhere until :func:`fit_end_stage` ran; ``moves_and_spread(...)`` also → the spread
+        ``(B, N, P)`` (m), 0 where it moves nothing.
     """
 
     def __init__(
@@ -309,34 +324,44 @@ class EndStage(nn.Module):
     ) -> None:
         super().__init__()
         self.crop = crop
-        self.members = nn.ModuleList(
-            nn.Sequential(
-                nn.Linear(NUM_FEATURES, hidden_dim),
-                nn.ReLU(),
-                nn.Linear(hidden_dim, hidden_dim),
-                nn.ReLU(),
-                nn.Linear(hidden_dim, 1),
-            )
-            for _ in range(members)
-        )
+        self.members = nn.ModuleList(_mlp(hidden_dim) for _ in range(members))
+        self.spread_members = nn.ModuleList(_mlp(hidden_dim) for _ in range(members))
         self.register_buffer("mean", torch.zeros(NUM_FEATURES))
         self.register_buffer("std", torch.ones(NUM_FEATURES))
+        self.register_buffer("spread_scale", torch.ones(()))
         self.register_buffer("fitted", torch.zeros((), dtype=torch.bool))
 
     def features(self, points, element_mask, element_class=None, point_mask=None):
         return end_features(points, element_mask, element_class, point_mask, self.crop)
 
+    def _mean_of(self, members, features: torch.Tensor) -> torch.Tensor:
+        x = (features.to(self.mean.dtype) - self.mean) / self.std
+        return torch.stack([m(x)[..., 0] for m in members]).mean(0)
+
     def moves_of(self, features: torch.Tensor) -> torch.Tensor:
         """The members' mean move (m) for features ``(..., NUM_FEATURES)`` → ``(...)``."""
-        x = (features.to(self.mean.dtype) - self.mean) / self.std
-        return torch.stack([m(x)[..., 0] for m in self.members]).mean(0).clamp(-MAX_MOVE_M, MAX_MOVE_M)
+        return self._mean_of(self.members, features).clamp(-MAX_MOVE_M, MAX_MOVE_M)
+
+    def residuals_of(self, features: torch.Tensor) -> torch.Tensor:
+        """The spread members' mean absolute residual (m, at least 1 mm) of each end's move → ``(...)``."""
+        return self._mean_of(self.spread_members, features).clamp(1e-3, MAX_MOVE_M)
 
     def moves(self, points, element_mask, element_class=None, point_mask=None) -> torch.Tensor:
+        return self.moves_and_spread(points, element_mask, element_class, point_mask)[0]
+
+    def moves_and_spread(
+        self, points, element_mask, element_class=None, point_mask=None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        b, n, p = points.shape[:3]
         if not bool(self.fitted):
             _check(points, element_mask, element_class, point_mask)
-            return points.new_zeros(*points.shape[:2], 2)
+            return points.new_zeros(b, n, 2), points.new_zeros(b, n, p)
         features, ok = self.features(points, element_mask, element_class, point_mask)
-        return torch.where(ok[..., None], self.moves_of(features).to(points.dtype), 0.0)
+        moves = torch.where(ok[..., None], self.moves_of(features).to(points.dtype), 0.0)
+        r = self.residuals_of(features).to(points.dtype)
+        w = torch.linspace(0.0, 1.0, p, dtype=points.dtype, device=points.device)
+        spread = self.spread_scale * torch.sqrt((r[..., :1] * (1 - w)) ** 2 + (r[..., 1:] * w) ** 2)
+        return moves, torch.where(ok[..., None], spread, 0.0)
 
 
 def build_end_stage(trust, codec_name: str) -> EndStage | None:
@@ -354,36 +379,9 @@ def build_end_stage(trust, codec_name: str) -> EndStage | None:
     return EndStage(crop=trust.gate_crop)
 
 
-def fit_end_stage(
-    stage: EndStage,
-    features: torch.Tensor,
-    moves: torch.Tensor,
-    steps: int = 3000,
-    batch_size: int = 512,
-    lr: float = 3e-3,
-    seed: int = 0,
-) -> list[float]:
-    """Fit ``stage`` by a Huber loss (1 m) on the moves: ``features (S, NUM_FEATURES)`` of ``S`` ends
-    (:meth:`EndStage.features`) and their ideal ``moves (S,)`` (m, :func:`ideal_end_moves`; clipped
-    to :data:`MAX_MOVE_M`). Each member starts from its own seed; cosine learning-rate decay.
-    Returns the mean loss of the last 100 steps of each member.
-
-    Raises:
-        ValueError: shapes that do not fit, NaN / inf, or no ends.
-    """
-    if features.dim() != 2 or features.shape[1] != NUM_FEATURES:
-        raise ValueError(f"features must have shape (S, {NUM_FEATURES}), got {tuple(features.shape)}")
-    if moves.shape != (features.shape[0],):
-        raise ValueError(f"moves must have shape ({features.shape[0]},), got {tuple(moves.shape)}")
-    if len(features) == 0:
-        raise ValueError("features must hold at least one end")
-    if not (torch.isfinite(features).all() and torch.isfinite(moves).all()):
-        raise ValueError("features and moves must be finite")
-    x = features.to(stage.mean.dtype)
-    mean, std = x.mean(0), x.std(0, correction=0) + 1e-6
-    xs, ys = (x - mean) / std, moves.to(x.dtype).clamp(-MAX_MOVE_M, MAX_MOVE_M)
+def _fit_members(members, xs, ys, steps, batch_size, lr, seed) -> list[float]:
     out = []
-    for k, member in enumerate(stage.members):
+    for k, member in enumerate(members):
         gen = torch.Generator().manual_seed(seed + k)
         for layer in member:
             if isinstance(layer, nn.Linear):
@@ -404,8 +402,48 @@ def fit_end_stage(
             decay.step()
             losses.append(float(loss.detach()))
         out.append(sum(losses[-100:]) / len(losses[-100:]))
+    return out
+
+
+def fit_end_stage(
+    stage: EndStage,
+    features: torch.Tensor,
+    moves: torch.Tensor,
+    steps: int = 3000,
+    batch_size: int = 512,
+    lr: float = 3e-3,
+    seed: int = 0,
+) -> list[float]:
+    """Fit ``stage`` by a Huber loss (1 m) on the moves: ``features (S, NUM_FEATURES)`` of ``S`` ends
+    (:meth:`EndStage.features`) and their ideal ``moves (S,)`` (m, :func:`ideal_end_moves`; clipped
+    to :data:`MAX_MOVE_M`); then its spread members on the absolute residuals of those moves (in
+    sample); then ``spread_scale``, so that 68 % of the fitted ends' residuals lie within their
+    spread (the error along the element at its ends; a moved element's points also carry the error
+    across it, which the stage does not rank). Each member starts from its own seed;
+    cosine learning-rate decay. Returns the mean loss of the last 100 steps of each move member.
+
+    Raises:
+        ValueError: shapes that do not fit, NaN / inf, or no ends.
+    """
+    if features.dim() != 2 or features.shape[1] != NUM_FEATURES:
+        raise ValueError(f"features must have shape (S, {NUM_FEATURES}), got {tuple(features.shape)}")
+    if moves.shape != (features.shape[0],):
+        raise ValueError(f"moves must have shape ({features.shape[0]},), got {tuple(moves.shape)}")
+    if len(features) == 0:
+        raise ValueError("features must hold at least one end")
+    if not (torch.isfinite(features).all() and torch.isfinite(moves).all()):
+        raise ValueError("features and moves must be finite")
+    x = features.to(stage.mean.dtype)
+    mean, std = x.mean(0), x.std(0, correction=0) + 1e-6
+    xs, ys = (x - mean) / std, moves.to(x.dtype).clamp(-MAX_MOVE_M, MAX_MOVE_M)
+    out = _fit_members(stage.members, xs, ys, steps, batch_size, lr, seed)
     with torch.no_grad():
         stage.mean.copy_(mean)
         stage.std.copy_(std)
+        residual = (ys - stage.moves_of(x)).abs()
+    _fit_members(stage.spread_members, xs, residual, steps, batch_size, lr, seed + len(stage.members))
+    with torch.no_grad():
+        ratio = residual / stage.residuals_of(x)
+        stage.spread_scale.fill_(float(torch.quantile(ratio.flatten()[: 2**24], 0.6827)))
         stage.fitted.fill_(True)
     return out

@@ -138,8 +138,20 @@ def test_an_unfitted_stage_moves_nothing_and_a_fitted_one_closes_the_gaps_it_was
     pts, targets = _gap_maps(np.random.default_rng(1), 40)
     mask = torch.ones(40, 3, dtype=torch.bool)
     assert (EndStage().moves(pts, mask) == 0).all()
-    moves = _fitted_stage().moves(pts, mask)
+    stage = _fitted_stage()
+    moves, spread = stage.moves_and_spread(pts, mask)
     assert (moves - targets).abs().mean() < 0.25 < targets.abs().mean()
+    assert (
+        torch.equal(moves, stage.moves(pts, mask)) and (spread >= 0).all() and float(stage.spread_scale) > 0
+    )
+    # 68 % of the fitted ends' residuals lie within their spread
+    f, ok = stage.features(
+        *_gap_maps(np.random.default_rng(0), 200)[:1], torch.ones(200, 3, dtype=torch.bool)
+    )
+    _, fit_targets = _gap_maps(np.random.default_rng(0), 200)
+    residual = (stage.moves_of(f) - fit_targets).abs()[ok]
+    within = (residual <= stage.spread_scale * stage.residuals_of(f)[ok]).float().mean()
+    assert float(within) == pytest.approx(0.6827, abs=0.01)
 
 
 def _model(end_stage=True, seed=0):
@@ -154,15 +166,18 @@ def _model(end_stage=True, seed=0):
     )
 
 
-def _set(module, last_bias: float):
-    """A fitted gate or stage whose members answer a constant: zero weights, ``last_bias`` out."""
+def _set(module, last_bias: float, spread_bias: float = 0.5):
+    """A fitted gate or stage whose members answer a constant: zero weights, ``last_bias`` out (the
+    stage's spread members ``spread_bias``)."""
     with torch.no_grad():
-        for member in module.members:
-            for layer in member:
-                if isinstance(layer, torch.nn.Linear):
-                    layer.weight.zero_()
-                    layer.bias.zero_()
-            member[-1].bias.fill_(last_bias)
+        groups = [(module.members, last_bias), (getattr(module, "spread_members", []), spread_bias)]
+        for members, bias in groups:
+            for member in members:
+                for layer in member:
+                    if isinstance(layer, torch.nn.Linear):
+                        layer.weight.zero_()
+                        layer.bias.zero_()
+                member[-1].bias.fill_(bias)
     module.fitted.fill_(True)
 
 
@@ -194,6 +209,8 @@ def test_where_the_gate_opens_each_element_is_its_online_side_with_its_ends_move
     torch.testing.assert_close(out.refined, move_ends(online, torch.ones(2, 4, 2)))  # the online side, moved
     assert torch.equal(out.end_moves, torch.ones(2, 4, 2)) and out.refined_elements.all()
     assert (out.choice == REFINED).all()  # the head's verdict is reported as it was
+    w = torch.linspace(0.0, 1.0, 10)  # the stage's spread: 0.5 m residual at either end
+    torch.testing.assert_close(out.spread, (0.5 * torch.sqrt((1 - w) ** 2 + w**2)).expand(2, 4, 10))
     _prefer(model, SMOOTHED_ONLINE)
     smooth = model.refine(online, end_stage=False).refined
     torch.testing.assert_close(model.refine(online).refined, move_ends(smooth, torch.ones(2, 4, 2)))
