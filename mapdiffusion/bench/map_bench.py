@@ -79,9 +79,9 @@ class BenchConfig:
 
     ``quality()`` is no part of that budget: one refiner with the neighbour layer, trained 6× longer
     on 8 error draws per patch (chosen on place-held-out validation,
-    ``benchmarks/map_place_validation.py``), with a trust head and a scene gate (scored with the gate
-    off too), and its regression twin; over its 30-minute target (2005 s when last timed, its
-    trainings 1500 s of it).
+    ``benchmarks/map_place_validation.py``), with a trust head, a scene gate and an end stage (scored
+    with the stage off, and the gate, too), and its regression twin; over its 30-minute target
+    (3053 s when last timed, on a slow day; its trainings 2127 s of it).
     """
 
     train_steps: int = 600
