@@ -269,7 +269,10 @@ def train_refiner(
         from torch.nn.parallel import DistributedDataParallel
 
         loss_module = DistributedDataParallel(loss_module, find_unused_parameters=True)
-    opt = torch.optim.AdamW(model.parameters(), lr=sched_cfg.lr, weight_decay=sched_cfg.weight_decay)
+    # the end stage is fitted after the last step, never by the loop; out of the optimiser, so a
+    # state written before the model had one resumes (its optimiser holds the other parameters)
+    trained = [p for name, p in model.named_parameters() if not name.startswith("end_stage.")]
+    opt = torch.optim.AdamW(trained, lr=sched_cfg.lr, weight_decay=sched_cfg.weight_decay)
     from mapdiffusion.bench.map_methods import SPREAD_LR_FACTOR, one_cycle, spread_only
 
     sched = one_cycle(opt, sched_cfg.lr, sched_cfg.steps)

@@ -158,6 +158,26 @@ def test_a_state_written_before_the_spread_stage_resumes_and_then_runs_it(tmp_pa
     assert done.steps_done == 4 + cfg.schedule.spread_steps and done.refiner.exists()
 
 
+def test_a_state_written_before_the_end_stage_resumes_into_a_model_with_one(tmp_path, monkeypatch):
+    from mapdiffusion.training import trainer
+
+    sched = {"steps": 4, "batch_size": 2, "val_every": 100, "checkpoint_every": 100, "spread_steps": 0}
+    path = _config(tmp_path, {"trust": True, "end_stage": False}, sched)
+    monkeypatch.setattr(trainer, "_Signals", lambda: _StopAt(2))
+    train_refiner(load_train_config(path), tmp_path / "old", progress=False)
+    monkeypatch.undo()
+    raw = json.loads(path.read_text())
+    del raw["model"]["end_stage"]  # the config file of such a run: the field's default (on) applies
+    path.write_text(json.dumps(raw))
+    state = torch.load(tmp_path / "old" / "state.pt", weights_only=False)
+    del state["config"]["model"]["end_stage"]
+    torch.save(state, tmp_path / "old" / "state.pt")
+    cfg = load_train_config(path)
+    assert cfg.model.end_stage
+    done = train_refiner(cfg, tmp_path / "old", resume=True, progress=False)
+    assert done.steps_done == 4 and load_checkpoint(done.refiner).end_stage is not None
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
