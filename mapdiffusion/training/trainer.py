@@ -418,6 +418,8 @@ def _load_weights(model: MapDiffusion, weights: dict, path: Path) -> None:
 GATE_PATCHES = 650
 """The scene gate is fitted on at most this many training patches (6 maps each), as many as in
 ``bench-map --quality``; a larger folder gives a random subset, so the fit stays a minute or two."""
+END_STAGE_STEPS = 3000
+"""Steps of each of the end stage's members (:func:`~mapdiffusion.end_stage.fit_end_stage`'s default)."""
 
 
 def fit_gate_on_pairs(
@@ -446,7 +448,7 @@ def fit_gate_on_pairs(
     fit_scene_gate(model.scene_gate, sets.gate_features, truncated, seed=seed)
     report = {"fitted": True, "maps": len(truncated), "truncated_share": float(truncated.float().mean())}
     if ends and len(sets.end_moves):  # the end stage, on the same maps' ends
-        fit_end_stage(model.end_stage, sets.end_features, sets.end_moves, seed=seed)
+        fit_end_stage(model.end_stage, sets.end_features, sets.end_moves, END_STAGE_STEPS, seed=seed)
         report["end_stage_ends"] = len(sets.end_moves)
     if val is not None:  # a folder's held-out scenes: their patches, and the metric with the gate
         vf, vt = gate_training_set(at_most(val.patches, GATE_PATCHES, seed + 1), seed=seed + 1)

@@ -248,10 +248,11 @@ def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_
     from mapdiffusion.bench.map_methods import fit_sets, gate_training_set
     from mapdiffusion.end_stage import EndStage, fit_end_stage
     from mapdiffusion.scene_gate import SceneGate, fit_scene_gate
-    from mapdiffusion.training import DataSpec, pairs_from_folder
+    from mapdiffusion.training import DataSpec, pairs_from_folder, trainer
 
     from .test_files_and_pairs import _data_writers
 
+    monkeypatch.setattr(trainer, "END_STAGE_STEPS", 40)  # the fit's steps do not change what is tested
     writers = _data_writers()
     root = tmp_path / "data"
     writers.write_womd(root / "womd" / "tfrecord-00000-of-00001_feedc0ffee123456.json.gz")
@@ -280,12 +281,10 @@ def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_
     sets = fit_sets(train.patches, seed=0, ends=True)
     assert bool(stage.fitted) and report["end_stage_ends"] == len(sets.end_moves) > 0
     by_hand = EndStage()
-    fit_end_stage(by_hand, sets.end_features, sets.end_moves, seed=0)
+    fit_end_stage(by_hand, sets.end_features, sets.end_moves, 40, seed=0)
     for name, value in by_hand.state_dict().items():
         torch.testing.assert_close(stage.state_dict()[name], value)
     # a folder with more patches than GATE_PATCHES fits on that many of them
-    from mapdiffusion.training import trainer
-
     monkeypatch.setattr(trainer, "GATE_PATCHES", 2)
     model = load_checkpoint(result.refiner)
     assert trainer.fit_gate_on_pairs(model, train, None, 0)["maps"] == 2 * 6 < 6 * len(train.patches)
