@@ -30,6 +30,7 @@ from mapdiffusion.end_stage import build_end_stage, move_ends
 from mapdiffusion.outputs import LossDraws, RefineOutput, SampleOutput
 from mapdiffusion.scene_gate import build_scene_gate
 from mapdiffusion.schedules import NoiseSchedule, Prediction, Truncation, from_x0
+from mapdiffusion.spread_calibration import SpreadCalibrator, calibration_features
 
 SMOOTHING_GAIN = 16.0
 """The smoothing step's gate is ``SMOOTHING_GAIN·w`` for its parameter ``w``: an optimiser's step on
@@ -82,6 +83,7 @@ class MapDiffusion(nn.Module):
             )
         self.scene_gate = build_scene_gate(cfg.trust, self.codec.name)
         self.end_stage = build_end_stage(cfg.trust, self.codec.name)
+        self.spread_calibrator = SpreadCalibrator() if cfg.trust and cfg.trust.spread_calibrator else None
 
         # MapDiffusionConfig.smoothing's learned step, gate SMOOTHING_GAIN·w; w = 0: the identity
         self.smoothing_weight = nn.Parameter(torch.zeros(())) if cfg.smoothing > 0 else None
@@ -439,6 +441,7 @@ class MapDiffusion(nn.Module):
         refine_elements: torch.Tensor | None = None,
         scene_gate: bool = True,
         end_stage: bool = True,
+        spread_calibrator: bool = True,
     ) -> RefineOutput:
         """Refine an online map by truncated reverse diffusion from ``t_trunc`` to 0.
 
@@ -457,6 +460,8 @@ class MapDiffusion(nn.Module):
                 :meth:`~mapdiffusion.scene_gate.SceneGate.gate`); ``False`` ignores it (and a
                 fitted end stage then moves the ends of every map).
             end_stage: apply the fitted end stage (``TrustConfig.end_stage``); ``False`` ignores it.
+            spread_calibrator: return the fitted spread calibrator's spread
+                (``TrustConfig.spread_calibrator``); ``False`` returns the head's and the stage's.
 
         With a trust head (``MapDiffusionConfig(trust=...)``) the head judges the correction the
         denoiser proposes at the deterministic start: the elements it trusts are refined, the
@@ -493,7 +498,7 @@ class MapDiffusion(nn.Module):
         if start == "noised":
             eps = torch.randn(z.shape, generator=generator, dtype=z.dtype).to(z.device)
             x_start = z + self.noise_scale() * eps
-        first = trust = spread = choice = opened = None
+        first = trust = spread = choice = opened = gate_p = stage_spread = None
         if self.trust is not None:
             x0, logits, log_spread = self._judge(z, masks)
             first = x0 if start == "deterministic" else None
@@ -502,6 +507,9 @@ class MapDiffusion(nn.Module):
             choice = logits.argmax(-1)
             if scene_gate and self.scene_gate is not None:
                 opened = self.scene_gate.is_open(online, element_mask, point_mask)
+                if bool(self.scene_gate.fitted):
+                    gate_p = self.scene_gate.probability(online, element_mask, point_mask)
+                    opened = gate_p > self.scene_gate.threshold
                 choice = self.scene_gate.gate(choice, logits, online, element_mask, point_mask, opened)
         if hold is not None:  # the caller's (oracle) verdict: refine these, return the others
             choice = torch.where(hold, REFINED, ONLINE)
@@ -520,6 +528,7 @@ class MapDiffusion(nn.Module):
         if choice is not None:
             changed = choice != ONLINE
             refined = torch.where(changed[..., None, None], refined, online)
+        head_spread = spread
         if (
             end_stage
             and cands is not None
@@ -527,15 +536,24 @@ class MapDiffusion(nn.Module):
             and self.end_stage is not None
             and bool(self.end_stage.fitted)
         ):
-            refined, changed, moves, spread = self._end_stage(
+            refined, changed, moves, spread, stage_spread = self._end_stage(
                 online, x, z, cands, choice, opened, masks, refined, changed, spread
             )
-        return RefineOutput(refined, out.timesteps, changed, trust, spread, choice, moves)
+        features = None
+        if self.spread_calibrator is not None and spread is not None:
+            features = calibration_features(
+                refined, head_spread, stage_spread, moves, gate_p, choice, element_class
+            )
+            if spread_calibrator and bool(self.spread_calibrator.fitted):
+                valid = point_mask & element_mask[..., None]
+                spread = self.spread_calibrator.spread(features).to(spread.dtype).masked_fill(~valid, 0.0)
+        return RefineOutput(refined, out.timesteps, changed, trust, spread, choice, moves, features)
 
     def _end_stage(self, online, x, z, cands, choice, opened, masks, refined, changed, spread=None):
         """The fitted end stage on the maps the gate opened (all maps when ``opened`` is None): each
         element it moves becomes the online side of ``choice`` with its ends moved, and its points'
-        spread the stage's. Returns ``(refined, changed, moves (B, N, 2), spread)``."""
+        spread the stage's. Returns ``(refined, changed, moves (B, N, 2), spread, the stage's spread
+        (B, N, P) of every element it can move, moved or not)``."""
         element_mask, point_mask, element_class = masks[0], masks[1], masks[4]
         moves, end_spread = self.end_stage.moves_and_spread(online, element_mask, element_class, point_mask)
         if opened is not None:
@@ -549,7 +567,7 @@ class MapDiffusion(nn.Module):
         refined = torch.where(moved[..., None, None], move_ends(base, moves), refined)
         if spread is not None:
             spread = torch.where(moved[..., None], end_spread.to(spread.dtype), spread)
-        return refined, changed | moved, moves, spread
+        return refined, changed | moved, moves, spread, end_spread
 
     def refine_points(
         self,

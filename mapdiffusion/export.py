@@ -72,6 +72,11 @@ class RefineProgram(nn.Module):
                 "cover it yet: refine such a model with model.refine (end_stage=False is what an export "
                 "would compute)"
             )
+        if model.spread_calibrator is not None and bool(model.spread_calibrator.fitted):
+            raise ValueError(
+                "model has a fitted spread calibrator (TrustConfig.spread_calibrator); the exported "
+                "program does not cover it yet: refine such a model with model.refine"
+            )
         self.model = model
         grid = [int(t) for t in model.truncation.inference_timesteps(num_steps)]
         self.num_steps, self.steps = num_steps, grid[:-1]

@@ -48,6 +48,10 @@ class RefineOutput:
     end_moves: ``(B, N, 2)`` how far the fitted end stage moved each element's start and end (m,
         positive extends; :mod:`mapdiffusion.end_stage`), 0 where it moved nothing; ``None``
         without a fitted end stage.
+    spread_features: ``(B, N, P, F)`` what a spread calibrator reads of each point
+        (:func:`~mapdiffusion.spread_calibration.calibration_features`, what
+        :func:`~mapdiffusion.spread_calibration.fit_spread_calibrator` is fitted on); ``None``
+        for a model built without one (``TrustConfig.spread_calibrator``).
     ``trust`` and ``spread`` are ``None`` for a model built without a trust head.
     """
 
@@ -58,6 +62,7 @@ class RefineOutput:
     spread: torch.Tensor | None = None
     choice: torch.Tensor | None = None
     end_moves: torch.Tensor | None = None
+    spread_features: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)

@@ -63,14 +63,17 @@ QUALITY_METHODS = (
         trust=True,
         scene_gate=True,
         end_stage=True,
+        spread_calibrator=True,
     ),
 )
 """The refiner of the quality run: the Transformer reading its 8 nearest points on other elements,
 with a trust head that picks per element the online element, its refinement or either smoothed, a
 scene gate that keeps the online side of that choice on maps it judges untruncated, and an end stage
-that, where the gate opens, returns each element's online side with its ends moved. The run also
-scores the same model with its end stage off (the name without ``+ends``) and with both off (the
-name without ``+gate+ends``)."""
+that, where the gate opens, returns each element's online side with its ends moved, and a spread
+calibrator (fitted last, on severity-1 maps of the training patches) that gives every returned
+point its spread. The run also scores the same model with its end stage off (the name without
+``+ends``) and with both off (the name without ``+gate+ends``), each with its head's and stage's
+spread."""
 
 
 @dataclass(frozen=True)
@@ -131,12 +134,12 @@ def _without_gate(method: mm.LearnedMethod) -> mm.LearnedMethod:
     """The same model with its gate off, and so its end stage (which acts where the gate opens)."""
     name = method.name.removesuffix("+ends")
     name = name.removesuffix("+gate") if name.endswith("+gate") else f"{name}:no-gate"
-    return replace(method, name=name, scene_gate=False, end_stage=False, view=True)
+    return replace(method, name=name, scene_gate=False, end_stage=False, spread_calibrator=False, view=True)
 
 
 def _without_ends(method: mm.LearnedMethod) -> mm.LearnedMethod:
     name = method.name.removesuffix("+ends") if method.name.endswith("+ends") else f"{method.name}:no-ends"
-    return replace(method, name=name, end_stage=False, view=True)
+    return replace(method, name=name, end_stage=False, spread_calibrator=False, view=True)
 
 
 def _scores_spread(method: mm.LearnedMethod) -> bool:
@@ -145,7 +148,8 @@ def _scores_spread(method: mm.LearnedMethod) -> bool:
 
 
 def _spread_stage(model, method, train, online, joint, cfg: BenchConfig, progress) -> None:
-    """Fit the spread of a method with a trust head to the trained model (``cfg.spread_steps``).
+    """Fit the spread of a method with a trust head to the trained model (``cfg.spread_steps``),
+    then its spread calibrator, if it has one.
 
     A method without a spread row (:func:`_scores_spread`: the regression twin) skips it; the stage
     never changes a choice.
@@ -156,6 +160,8 @@ def _spread_stage(model, method, train, online, joint, cfg: BenchConfig, progres
         mm.fit_spread(
             model, method, train, online, joint, steps, cfg.batch_size, lr, cfg.seed + 1, progress, frac
         )
+    if method.spread_calibrator and _scores_spread(method):  # last: it reads every other stage's output
+        mm.fit_calibrator(model, method, train, cfg.seed + 3)
 
 
 def _progress():

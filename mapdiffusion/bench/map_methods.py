@@ -45,6 +45,8 @@ class LearnedMethod:
             training (:func:`fit_gate`) and applied by :func:`refine_set`.
         end_stage: with ``scene_gate``, an end stage (``TrustConfig.end_stage``) fitted with the
             gate on the same simulated maps.
+        spread_calibrator: with ``trust``, a spread calibrator (``TrustConfig.spread_calibrator``)
+            fitted last (:func:`fit_calibrator`) and applied by :func:`refine_set`.
         view: another method's model scored with its gate or its end stage off
             (``bench-map --quality``), at the default setting only.
     """
@@ -61,6 +63,7 @@ class LearnedMethod:
     smoothing: float = 0.0
     scene_gate: bool = False
     end_stage: bool = False
+    spread_calibrator: bool = False
     view: bool = False
 
 
@@ -123,6 +126,7 @@ def build_model(
             geometry=geometry,
             scene_gate=method.scene_gate,
             end_stage=method.end_stage,
+            spread_calibrator=method.spread_calibrator,
         )
         if method.trust
         else None,
@@ -411,6 +415,57 @@ def fit_spread(
             p.requires_grad_(flags[name])
 
 
+CALIBRATION_PATCHES = 400
+"""Training patches whose simulated maps the spread calibrator is fitted on (one map each)."""
+
+
+@torch.no_grad()
+def calibration_set(
+    model: MapDiffusion,
+    method: LearnedMethod,
+    patches: PatchSet,
+    severity: float = 1.0,
+    seed: int = 0,
+    num_patches: int = CALIBRATION_PATCHES,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """What the spread calibrator reads of every ground-truth point of the maps ``model`` returns
+    for one simulated online map of (at most ``num_patches`` of) ``patches`` at ``severity``, all
+    components, and each point's error: ``(S, NUM_FEATURES)``, ``(S,)`` (m)."""
+    from mapdiffusion.bench.map_data import simulate
+
+    if model.spread_calibrator is None:
+        raise ValueError(f"calibration_set needs a model with a spread calibrator; {method.name} has none")
+    pick = np.random.default_rng(seed).permutation(len(patches))[:num_patches]
+    sub = patches.subset(np.sort(pick))
+    sim = simulate(sub, severity, "all", seed=seed)
+    n = sub.gt.shape[1]
+    feats, errs = [], []
+    for sl, k, x, kw in _batch_inputs(method, sub, sim.online, sim.online_mask, sim.classes, 64):
+        res = model.refine(x, scene_gate=method.scene_gate, end_stage=method.end_stage, **kw)
+        k = min(k, n)
+        joint = torch.as_tensor(sim.joint[sl, :k])
+        err = (res.refined[:, :k] - torch.as_tensor(sub.gt[sl, :k])).norm(dim=-1)
+        feats.append(res.spread_features[:, :k][joint].flatten(0, 1))
+        errs.append(err[joint].flatten())
+    return torch.cat(feats), torch.cat(errs)
+
+
+def fit_calibrator(model: MapDiffusion, method: LearnedMethod, patches: PatchSet, seed: int = 0) -> None:
+    """Fit ``model``'s spread calibrator on :func:`calibration_set`'s points (severity 1, the
+    mapper the benchmark scores: a calibrator learns the error of the maps it is fitted on)."""
+    from mapdiffusion.spread_calibration import fit_spread_calibrator
+
+    start = time.perf_counter()
+    features, errors = calibration_set(model, method, patches, seed=seed)
+    loss = fit_spread_calibrator(model.spread_calibrator, features, errors, seed=seed)
+    log.info(
+        "spread calibrator fitted on %d points in %.0f s, final loss %.4f",
+        len(errors),
+        time.perf_counter() - start,
+        loss,
+    )
+
+
 def _track_inputs(agents: torch.Tensor, agent_mask: torch.Tensor) -> dict:
     """The vehicles' histories as the ``context_polylines`` keyword inputs of a tracks method."""
     points, valid = agent_polylines(agents, agent_mask, vehicles_only=True)
@@ -474,6 +529,7 @@ def refine_set(
             generator=gen,
             scene_gate=method.scene_gate,
             end_stage=method.end_stage,
+            spread_calibrator=method.spread_calibrator,
             **kw,
         )
         out[sl, :n] = res.refined.numpy()

@@ -86,6 +86,11 @@ class TrustConfig:
             the gate opens, every element it can move is returned as the online side of the
             head's choice with its ends moved to where the stage puts them. Fitted after training
             (:func:`~mapdiffusion.end_stage.fit_end_stage`); until then it moves nothing.
+        spread_calibrator: add a :class:`~mapdiffusion.spread_calibration.SpreadCalibrator`: one
+            model of each returned point's error over the head's spread, the end stage's and
+            what each moved (:mod:`mapdiffusion.spread_calibration`). Fitted after the gate and the
+            stage (:func:`~mapdiffusion.spread_calibration.fit_spread_calibrator`); until then the
+            spread is the head's and the stage's, as without it.
         gate_threshold: the gate opens above this probability that the map is truncated.
         gate_crop: the mapper's crop ``((xmin, xmax), (ymin, ymax))`` (m); ends within
             ``gate_border_m`` of its edge are clipped, not cut, and the gate does not read them.
@@ -98,6 +103,7 @@ class TrustConfig:
     spread_inputs: str = "invariant"
     scene_gate: bool = False
     end_stage: bool = False
+    spread_calibrator: bool = False
     gate_threshold: float = 0.5
     # the online-mapping crop, mapdiffusion.evaluation's DEFAULT_CROP (not imported: the core stays light)
     gate_crop: tuple[tuple[float, float], tuple[float, float]] = ((-30.0, 30.0), (-15.0, 15.0))

@@ -256,3 +256,43 @@ def test_the_end_stage_is_fitted_on_the_gate_s_maps_and_the_quality_run_scores_i
     assert no_gate.name == "t" and not no_gate.scene_gate and not no_gate.end_stage
     model.scene_gate.threshold = 1e-9  # open on every map: the stage moves ends
     assert not np.array_equal(mm.refine_set(model, method, *args), mm.refine_set(model, no_ends, *args))
+
+
+def test_the_spread_calibrator_is_fitted_last_on_severity_1_maps_and_changes_the_spread_alone(monkeypatch):
+    from mapdiffusion.spread_calibration import NUM_FEATURES
+
+    patches = _patches_with_agents()
+    method = mm.LearnedMethod("t+gate+ends", "unet1d", trust=True, scene_gate=True, end_stage=True)
+    method = dataclasses.replace(method, spread_calibrator=True)
+    model = mm.build_model(method, 5, 16, 1, smoothing=3.0)
+    mm.fit_gate(model, mm.fit_sets(patches, num_draws=2, seed=0, ends=True))
+    features, errors = mm.calibration_set(model, method, patches, seed=3, num_patches=5)
+    assert features.shape == (len(errors), NUM_FEATURES) and len(errors) > 0 and (errors >= 0).all()
+    online = patches.gt + 0.3
+    args = (patches, online, patches.mask, patches.classes, "deterministic", 1)
+    before, spread_before = mm.refine_set(model, method, *args, with_spread=True)
+    mm.fit_calibrator(model, method, patches, seed=3)
+    assert bool(model.spread_calibrator.fitted)
+    after, spread_after = mm.refine_set(model, method, *args, with_spread=True)
+    np.testing.assert_array_equal(after, before)
+    assert not np.array_equal(spread_after, spread_before)
+    # the views score the head's and the stage's spread, as before the calibrator
+    for view in (map_bench._without_ends(method), map_bench._without_gate(method)):
+        assert not view.spread_calibrator
+    _, spread_view = mm.refine_set(model, map_bench._without_ends(method), *args, with_spread=True)
+    _, spread_plain = mm.refine_set(
+        model,
+        dataclasses.replace(map_bench._without_ends(method), spread_calibrator=True),
+        *args,
+        with_spread=True,
+    )
+    assert not np.array_equal(spread_view, spread_plain)
+    # fitted in the spread stage, after the head's spread, for the methods with a spread row only
+    fitted = []
+    monkeypatch.setattr(mm, "fit_calibrator", lambda model, method, *a, **k: fitted.append(method.name))
+    cfg = dataclasses.replace(BenchConfig.quick(), spread_steps=0)
+    map_bench._spread_stage(None, method, None, None, None, cfg, None)
+    twin = dataclasses.replace(method, name="t:regression", regression=True)
+    map_bench._spread_stage(None, twin, None, None, None, cfg, None)
+    assert fitted == ["t+gate+ends"]
+    assert [m.spread_calibrator for m in BenchConfig.quality().methods] == [True]
