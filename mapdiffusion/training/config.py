@@ -32,6 +32,7 @@ class ModelSpec:
     loss_reduction: str = "mean"
     scene_gate: bool = True
     end_stage: bool = True
+    spread_calibrator: bool = True
 
     def build(self) -> MapDiffusionConfig:
         """The :class:`~mapdiffusion.MapDiffusionConfig` of this spec (Cartesian 2-D points)."""
@@ -57,6 +58,7 @@ class ModelSpec:
                     smoothing=self.smoothing,
                     scene_gate=self.scene_gate,
                     end_stage=self.end_stage and self.scene_gate,
+                    spread_calibrator=self.spread_calibrator,
                 )
                 if self.trust
                 else None
@@ -215,6 +217,7 @@ FIELD_DOCS = {
     "model.smoothing": "smoothing lambda (m^3, per length as a cubic smoothing spline) of the trust head's smoothed candidates",
     "model.loss_reduction": "'mean' over valid points or 'sum' per scene (see MapDiffusionConfig)",
     "model.end_stage": "with model.scene_gate: add the end stage (where the gate opens, each element's online side with its ends moved to where the stage puts them), fitted with the gate",
+    "model.spread_calibrator": "with model.trust: add the spread calibrator (one model of each returned point's error), fitted last on the training pairs the refiner returns",
     "model.scene_gate": "with model.trust: add the scene gate (keeps the online side of the head's choice on maps it judges untruncated), fitted after training on the data folder's simulated maps; a paired-file run leaves it unfitted (open)",
     "data.root": "(a) a data folder of any layout the readers know; online maps are simulated",
     "data.online": "(b) an online result file (MapTR nuscmap_results.json / StreamMapNet submission_vector.json)",

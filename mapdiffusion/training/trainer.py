@@ -173,15 +173,11 @@ def _used_slots(mask: np.ndarray) -> int:
     return int(np.flatnonzero(mask.any(0)).max(initial=0)) + 1
 
 
-@torch.no_grad()
-def validation_metric(model: MapDiffusion, pairs: TrainingPairs, batch: int = 64) -> dict:
-    """Mean point distance (m) to the ground truth of the one-step deterministic refinement and of
-    the online map itself, over the valid elements of ``pairs``."""
-    was_training = model.training
-    model.eval()
+def _refined_batches(model: MapDiffusion, pairs: TrainingPairs, batch: int):
+    """``(online, gt, element mask, refine's output)`` for batches of ``pairs`` with similar element
+    counts (little padding), trimmed to the slots they use: one deterministic step each."""
     dev = next(model.parameters()).device
-    err_ref = err_on = count = 0.0
-    order = np.argsort(pairs.mask.sum(1), kind="stable")  # similar element counts, little padding
+    order = np.argsort(pairs.mask.sum(1), kind="stable")
     for s in range(0, len(pairs), batch):
         rows = order[s : s + batch]
         n = _used_slots(pairs.mask[rows])
@@ -189,8 +185,18 @@ def validation_metric(model: MapDiffusion, pairs: TrainingPairs, batch: int = 64
         gt = torch.as_tensor(pairs.gt[rows, :n], device=dev)
         m = torch.as_tensor(pairs.mask[rows, :n], device=dev)
         cls = torch.as_tensor(pairs.classes[rows, :n], device=dev)
-        out = model.refine(on, element_mask=m, element_class=cls).refined
-        err_ref += float((out - gt).norm(dim=-1)[m].sum())
+        yield on, gt, m, model.refine(on, element_mask=m, element_class=cls)
+
+
+@torch.no_grad()
+def validation_metric(model: MapDiffusion, pairs: TrainingPairs, batch: int = 64) -> dict:
+    """Mean point distance (m) to the ground truth of the one-step deterministic refinement and of
+    the online map itself, over the valid elements of ``pairs``."""
+    was_training = model.training
+    model.eval()
+    err_ref = err_on = count = 0.0
+    for on, gt, m, res in _refined_batches(model, pairs, batch):
+        err_ref += float((res.refined - gt).norm(dim=-1)[m].sum())
         err_on += float((on - gt).norm(dim=-1)[m].sum())
         count += float(m.sum()) * on.shape[2]
     model.train(was_training)
@@ -269,9 +275,11 @@ def train_refiner(
         from torch.nn.parallel import DistributedDataParallel
 
         loss_module = DistributedDataParallel(loss_module, find_unused_parameters=True)
-    # the end stage is fitted after the last step, never by the loop; out of the optimiser, so a
-    # state written before the model had one resumes (its optimiser holds the other parameters)
-    trained = [p for name, p in model.named_parameters() if not name.startswith("end_stage.")]
+    # the end stage and the spread calibrator are fitted after the last step, never by the loop; out
+    # of the optimiser, so a state written before the model had one resumes (its optimiser holds
+    # the other parameters)
+    fitted_after = ("end_stage.", "spread_calibrator.")
+    trained = [p for name, p in model.named_parameters() if not name.startswith(fitted_after)]
     opt = torch.optim.AdamW(trained, lr=sched_cfg.lr, weight_decay=sched_cfg.weight_decay)
     from mapdiffusion.bench.map_methods import SPREAD_LR_FACTOR, one_cycle, spread_only
 
@@ -396,6 +404,8 @@ def train_refiner(
         report = {"train_config": config.to_dict(), "data": train.report, "steps": step}
         if model.scene_gate is not None:
             report["scene_gate"] = fit_gate_on_pairs(model, train, val, sched_cfg.seed)
+        if model.spread_calibrator is not None:  # last: it reads what every other stage returns
+            report["spread_calibrator"] = fit_calibrator_on_pairs(model, train, sched_cfg.seed)
         save_checkpoint(model, refiner, extra=report)
         seconds = time.perf_counter() - started
         (out / "train_report.json").write_text(
@@ -407,12 +417,35 @@ def train_refiner(
 
 
 def _load_weights(model: MapDiffusion, weights: dict, path: Path) -> None:
-    """Load a state's weights; one written before the model had a scene gate or an end stage lacks
-    their weights, which the loop never trains (they are fitted after the last step)."""
+    """Load a state's weights; one written before the model had a scene gate, an end stage or a
+    spread calibrator lacks their weights, which the loop never trains (they are fitted after the
+    last step)."""
     missing, unexpected = model.load_state_dict(weights, strict=False)
-    missing = [k for k in missing if not k.startswith(("scene_gate.", "end_stage."))]
+    missing = [k for k in missing if not k.startswith(("scene_gate.", "end_stage.", "spread_calibrator."))]
     if missing or unexpected:
         raise ValueError(f"{path} does not fit the model: missing {missing}, unexpected {unexpected}")
+
+
+@torch.no_grad()
+def fit_calibrator_on_pairs(model: MapDiffusion, pairs: TrainingPairs, seed: int, batch: int = 64) -> dict:
+    """Fit ``model``'s spread calibrator on what it returns for the training pairs (a data folder's
+    simulated maps, or the mapper's own output of a paired-file run: the error it will meet) and
+    report the points and the final loss."""
+    from mapdiffusion.spread_calibration import fit_spread_calibrator
+
+    start = time.perf_counter()
+    was_training = model.training
+    model.eval()
+    feats, errs = [], []
+    for _, gt, m, out in _refined_batches(model, pairs, batch):
+        feats.append(out.spread_features[m].flatten(0, 1).cpu())
+        errs.append((out.refined - gt).norm(dim=-1)[m].flatten().cpu())
+    model.train(was_training)
+    with torch.enable_grad():
+        loss = fit_spread_calibrator(model.spread_calibrator, torch.cat(feats), torch.cat(errs), seed=seed)
+    report = {"points": int(sum(len(e) for e in errs)), "loss": loss, "seconds": time.perf_counter() - start}
+    log.info("spread calibrator: %s", report)
+    return report
 
 
 GATE_PATCHES = 650

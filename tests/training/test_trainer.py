@@ -128,7 +128,9 @@ def test_the_spread_stage_trains_the_spread_alone_and_resumes_bit_for_bit(tmp_pa
     assert train_refiner(short, tmp_path / "short", progress=False).steps_done == 4
     whole, before = _weights(tmp_path / "whole"), _weights(tmp_path / "short")
     moved = {k for k in whole if not torch.equal(whole[k], before[k])}
-    assert moved and all(k.startswith("trust.spread") for k in moved), moved
+    # the spread, and the calibrator fitted after it on what the model returns
+    assert moved and all(k.startswith(("trust.spread", "spread_calibrator.")) for k in moved), moved
+    assert any(k.startswith("trust.spread") for k in moved)
     monkeypatch.setattr(trainer, "_Signals", lambda: _StopAt(stop_at))
     cut = train_refiner(cfg, tmp_path / "cut", progress=False)
     assert cut.stopped_by == signal.SIGTERM and cut.steps_done == stop_at
@@ -266,6 +268,8 @@ def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_
     report = json.loads((tmp_path / "run" / "train_report.json").read_text())["scene_gate"]
     assert report["fitted"] and report["maps"] > 0
     assert {"val_open_truncated", "val_open_untruncated", "val_l2_m"} <= set(report)
+    calibrator = json.loads((tmp_path / "run" / "train_report.json").read_text())["spread_calibrator"]
+    assert calibrator["points"] > 0 and bool(load_checkpoint(result.refiner).spread_calibrator.fitted)
     gate = load_checkpoint(result.refiner).scene_gate
     assert bool(gate.fitted)
     # the same fit, by hand, on the simulated maps of the training scene alone
@@ -293,6 +297,7 @@ def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_
     files = train_refiner(load_train_config(cfg, []), tmp_path / "files", progress=False)
     assert not bool(load_checkpoint(files.refiner).scene_gate.fitted)
     assert not bool(load_checkpoint(files.refiner).end_stage.fitted)
+    assert bool(load_checkpoint(files.refiner).spread_calibrator.fitted)  # on the mapper's own maps
     report = json.loads((tmp_path / "files" / "train_report.json").read_text())["scene_gate"]
     assert report == {"fitted": False, "why": report["why"]} and "paired files" in report["why"]
 
