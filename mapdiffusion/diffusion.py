@@ -506,10 +506,11 @@ class MapDiffusion(nn.Module):
             spread = torch.exp(log_spread).masked_fill(~(point_mask & element_mask[..., None]), 0.0)
             choice = logits.argmax(-1)
             if scene_gate and self.scene_gate is not None:
-                opened = self.scene_gate.is_open(online, element_mask, point_mask)
-                if bool(self.scene_gate.fitted):
+                if bool(self.scene_gate.fitted):  # is_open, keeping the probability for the calibrator
                     gate_p = self.scene_gate.probability(online, element_mask, point_mask)
                     opened = gate_p > self.scene_gate.threshold
+                else:
+                    opened = self.scene_gate.is_open(online, element_mask, point_mask)
                 choice = self.scene_gate.gate(choice, logits, online, element_mask, point_mask, opened)
         if hold is not None:  # the caller's (oracle) verdict: refine these, return the others
             choice = torch.where(hold, REFINED, ONLINE)
