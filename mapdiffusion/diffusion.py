@@ -7,7 +7,7 @@ import math
 import torch
 from torch import nn
 
-from mapdiffusion import samplers, sparse
+from mapdiffusion import samplers, sparse, trust_steps
 from mapdiffusion._validation import (
     check_context,
     check_finite,
@@ -21,16 +21,14 @@ from mapdiffusion.denoisers import build_denoiser
 from mapdiffusion.denoisers.trust import (
     ONLINE,
     REFINED,
-    SMOOTHED_ONLINE,
     SMOOTHED_REFINED,
     TrustHead,
-    smoothed,
 )
-from mapdiffusion.end_stage import build_end_stage, move_ends
+from mapdiffusion.end_stage import build_end_stage
 from mapdiffusion.outputs import LossDraws, RefineOutput, SampleOutput
 from mapdiffusion.scene_gate import build_scene_gate
 from mapdiffusion.schedules import NoiseSchedule, Prediction, Truncation, from_x0
-from mapdiffusion.spread_calibration import SpreadCalibrator, calibration_features
+from mapdiffusion.spread_calibration import SpreadCalibrator
 
 SMOOTHING_GAIN = 16.0
 """The smoothing step's gate is ``SMOOTHING_GAIN·w`` for its parameter ``w``: an optimiser's step on
@@ -295,9 +293,9 @@ class MapDiffusion(nn.Module):
                 rows = lambda a: None if a is None else a[start]  # noqa: E731
                 inputs = (rows(x), rows(z_online), rows(z_target), rows(target_x))
                 masks = tuple(rows(a) for a in masks)
-                trust = self._trust_loss(*inputs, masks, x0_hat[start].detach())
+                trust = trust_steps.trust_loss(self, *inputs, masks, x0_hat[start].detach())
             else:
-                trust = self._trust_loss(x, z_online, z_target, target_x, masks)
+                trust = trust_steps.trust_loss(self, x, z_online, z_target, target_x, masks)
             total = total + trust_weight * trust
         return total
 
@@ -338,69 +336,6 @@ class MapDiffusion(nn.Module):
         """``x̂_0`` of the deterministic start: the online latent itself, labelled ``t_trunc``."""
         t = torch.full((z.shape[0],), self.truncation.t_trunc, dtype=torch.long, device=z.device)
         return self._x0_hat(z, t, *masks)
-
-    def _judge(self, z: torch.Tensor, masks: tuple):
-        """The first-step ``x̂_0`` at the deterministic start and the trust head's verdict on it:
-        ``(x̂_0, logits (B, N, C), log_spread (B, N, P))``."""
-        x0 = self._x0_at_start(z, masks)
-        logits, log_spread = self.trust(z, x0 - z, masks[0], masks[1], masks[4])
-        return x0, logits, log_spread
-
-    def _candidates(self, z: torch.Tensor, refined: torch.Tensor, point_mask: torch.Tensor) -> torch.Tensor:
-        """``(B, N, C, P, D)``: the latent of each candidate, in the order of ``CANDIDATES``."""
-        cands = [z, refined]
-        if self.config.trust.smoothing > 0:
-            cands += [smoothed(c, point_mask, self.config.trust, self.codec.scale) for c in (z, refined)]
-        return torch.stack(cands, dim=2)
-
-    @staticmethod
-    def _pick(candidates: torch.Tensor, choice: torch.Tensor) -> torch.Tensor:
-        index = choice[:, :, None, None, None].expand(-1, -1, 1, *candidates.shape[3:])
-        return candidates.gather(2, index)[:, :, 0]
-
-    def _trust_loss(self, x, z_online, z_target, target_x, masks, x0=None) -> torch.Tensor:
-        """Choice: expected regret (point and segment distances) over the candidates; spreads: Gaussian
-        NLL of the returned map's error. ``x0``: the start's detached ``x̂_0`` if the caller has it."""
-        element_mask, point_mask = masks[0], masks[1]
-        with torch.no_grad():
-            if x0 is None:
-                x0 = self._x0_at_start(z_online, masks)
-            cands = self._candidates(z_online, x0, point_mask)
-        logits, *spreads = self.trust(z_online, x0 - z_online, *masks[:2], masks[4], aux=True)
-        pm = (point_mask & element_mask[..., None]).to(x.dtype)
-        # per-point distance (not squared: a few far-off elements must not outvote many near ones)
-        # plus the distance between consecutive-point segments (tangents, so headings count too)
-        miss = cands - z_target[:, :, None]
-        seg = (pm[..., 1:] * pm[..., :-1])[:, :, None]
-        err = (miss.norm(dim=-1) * pm[:, :, None]).sum(-1) + (
-            torch.diff(miss, dim=-2).norm(dim=-1) * seg
-        ).sum(-1)
-        best = err.min(-1, keepdim=True).values
-        span = (err.max(-1).values - best[..., 0]) * element_mask.to(x.dtype)
-        regret = (torch.softmax(logits, -1) * (err - best)).sum(-1) * element_mask.to(x.dtype)
-        loss = regret.sum() / span.sum().clamp(min=torch.finfo(x.dtype).tiny)
-        lin = list(self.codec.linear_dims)
-        if lin:
-            # the map refine returns: the head's choice behind a fitted gate, then a fitted end stage
-            choice = logits.detach().argmax(-1)
-            opened = None
-            if self.scene_gate is not None and bool(self.scene_gate.fitted):
-                opened = self.scene_gate.is_open(x, element_mask, point_mask)
-                choice = self.scene_gate.gate(choice, logits.detach(), x, element_mask, point_mask, opened)
-            returned = self.codec.apply_refinement(x, z_online, self._pick(cands, choice))
-            weights = [pm, pm]  # the returned spread, and the auxiliary one (see TrustHead)
-            if self.end_stage is not None and bool(self.end_stage.fitted):
-                with torch.no_grad():
-                    none = torch.zeros_like(element_mask)
-                    returned, moved = self._end_stage(
-                        x, x, z_online, cands, choice, opened, masks, returned, none
-                    )[:2]
-                weights[0] = pm * (~moved)[..., None].to(pm.dtype)  # the stage gives the moved ones' spread
-            e2 = ((returned - target_x)[..., lin] ** 2).sum(-1)
-            for log_spread, w in zip(spreads, weights, strict=False):
-                nll = log_spread + 0.5 * e2 * torch.exp(-2 * log_spread)
-                loss = loss + (nll * w).sum() / w.sum().clamp(min=1)
-        return loss
 
     # ------------------------------------------------------------------ inference
     def _sample_latent(self, x_start, num_steps, sampler, eta, generator, masks, hold=None, first=None):
@@ -498,20 +433,11 @@ class MapDiffusion(nn.Module):
         if start == "noised":
             eps = torch.randn(z.shape, generator=generator, dtype=z.dtype).to(z.device)
             x_start = z + self.noise_scale() * eps
-        first = trust = spread = choice = opened = gate_p = stage_spread = None
+        first = trust = spread = choice = judged = stage_spread = None
         if self.trust is not None:
-            x0, logits, log_spread = self._judge(z, masks)
-            first = x0 if start == "deterministic" else None
-            trust = (1 - torch.softmax(logits, -1)[..., ONLINE]).masked_fill(~element_mask, 0.0)
-            spread = torch.exp(log_spread).masked_fill(~(point_mask & element_mask[..., None]), 0.0)
-            choice = logits.argmax(-1)
-            if scene_gate and self.scene_gate is not None:
-                if bool(self.scene_gate.fitted):  # is_open, keeping the probability for the calibrator
-                    gate_p = self.scene_gate.probability(online, element_mask, point_mask)
-                    opened = gate_p > self.scene_gate.threshold
-                else:
-                    opened = self.scene_gate.is_open(online, element_mask, point_mask)
-                choice = self.scene_gate.gate(choice, logits, online, element_mask, point_mask, opened)
+            judged = trust_steps.verdict(self, online, z, masks, scene_gate)
+            first = judged.x0 if start == "deterministic" else None
+            trust, spread, choice = judged.trust, judged.spread, judged.choice
         if hold is not None:  # the caller's (oracle) verdict: refine these, return the others
             choice = torch.where(hold, REFINED, ONLINE)
         if choice is not None:
@@ -521,8 +447,8 @@ class MapDiffusion(nn.Module):
         latent = self._smoothing_step(out.sample, point_mask)
         cands = None
         if choice is not None and self.config.trust is not None:
-            cands = self._candidates(z, out.sample, point_mask)
-            latent = self._pick(cands, choice)
+            cands = trust_steps.candidates(self, z, out.sample, point_mask)
+            latent = trust_steps.pick(cands, choice)
         refined = self.codec.apply_refinement(x, z, latent)
         refined = torch.where(point_mask[..., None], refined, online)
         changed = moves = None
@@ -537,38 +463,21 @@ class MapDiffusion(nn.Module):
             and self.end_stage is not None
             and bool(self.end_stage.fitted)
         ):
-            refined, changed, moves, spread, stage_spread = self._end_stage(
-                online, x, z, cands, choice, opened, masks, refined, changed, spread
+            refined, changed, moves, spread, stage_spread = trust_steps.end_stage(
+                self, online, x, z, cands, choice, judged.opened, masks, refined, changed, spread
             )
-        features = None
-        if self.spread_calibrator is not None and spread is not None:
-            features = calibration_features(
-                refined, head_spread, stage_spread, moves, gate_p, choice, element_class
-            )
-            if spread_calibrator and bool(self.spread_calibrator.fitted):
-                valid = point_mask & element_mask[..., None]
-                spread = self.spread_calibrator.spread(features).to(spread.dtype).masked_fill(~valid, 0.0)
+        gate_p = None if judged is None else judged.gate_probability
+        spread, features = trust_steps.calibrate(
+            self,
+            refined,
+            (spread, head_spread, stage_spread),
+            moves,
+            gate_p,
+            choice,
+            masks,
+            spread_calibrator,
+        )
         return RefineOutput(refined, out.timesteps, changed, trust, spread, choice, moves, features)
-
-    def _end_stage(self, online, x, z, cands, choice, opened, masks, refined, changed, spread=None):
-        """The fitted end stage on the maps the gate opened (all maps when ``opened`` is None): each
-        element it moves becomes the online side of ``choice`` with its ends moved, and its points'
-        spread the stage's. Returns ``(refined, changed, moves (B, N, 2), spread, the stage's spread
-        (B, N, P) of every element it can move, moved or not)``."""
-        element_mask, point_mask, element_class = masks[0], masks[1], masks[4]
-        moves, end_spread = self.end_stage.moves_and_spread(online, element_mask, element_class, point_mask)
-        if opened is not None:
-            moves = moves * opened[:, None, None].to(moves.dtype)
-        smooth = choice >= SMOOTHED_ONLINE
-        base = online
-        if bool(smooth.any()):
-            smoothed_online = self.codec.apply_refinement(x, z, cands[:, :, SMOOTHED_ONLINE])
-            base = torch.where(smooth[..., None, None], smoothed_online, online)
-        moved = (moves != 0).any(-1)
-        refined = torch.where(moved[..., None, None], move_ends(base, moves), refined)
-        if spread is not None:
-            spread = torch.where(moved[..., None], end_spread.to(spread.dtype), spread)
-        return refined, changed | moved, moves, spread, end_spread
 
     def refine_points(
         self,
@@ -634,7 +543,7 @@ class MapDiffusion(nn.Module):
         hold = choice = None
         if self.trust is not None:
             single = (element_mask, point_mask, cond, cond_mask, element_class, *ctx)
-            _, logits, _ = self._judge(z_single, single)
+            _, logits, _ = trust_steps.judge(self, z_single, single)
             choice = rep(logits.argmax(-1).masked_fill(~element_mask, ONLINE))
             hold = (choice == REFINED) | (choice == SMOOTHED_REFINED)
         out = self._sample_latent(
@@ -642,7 +551,7 @@ class MapDiffusion(nn.Module):
         )
         final = self._smoothing_step(out.sample, masks[1])
         if choice is not None:  # held elements pick a candidate built from z alone
-            final = self._pick(self._candidates(z, out.sample, masks[1]), choice)
+            final = trust_steps.pick(trust_steps.candidates(self, z, out.sample, masks[1]), choice)
         samples = self.codec.apply_refinement(xk, z, final).reshape(k, b, *x.shape[1:])
         z_mean = final.reshape(k, b, *z.shape[1:]).mean(0)
         mean = self.codec.apply_refinement(x, z_single, z_mean)

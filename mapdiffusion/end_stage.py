@@ -39,6 +39,7 @@ import torch
 from einops import rearrange, repeat
 from torch import nn
 
+from mapdiffusion._fitting import check_table, fit_mlp
 from mapdiffusion._validation import check_mask
 from mapdiffusion.denoisers.trust import TrustConfig
 
@@ -382,26 +383,11 @@ def build_end_stage(trust, codec_name: str) -> EndStage | None:
 def _fit_members(members, xs, ys, steps, batch_size, lr, seed) -> list[float]:
     out = []
     for k, member in enumerate(members):
-        gen = torch.Generator().manual_seed(seed + k)
-        for layer in member:
-            if isinstance(layer, nn.Linear):
-                bound = 1 / math.sqrt(layer.in_features)
-                with torch.no_grad():
-                    layer.weight.uniform_(-bound, bound, generator=gen)
-                    layer.bias.uniform_(-bound, bound, generator=gen)
-        member.requires_grad_(True)  # trainable whatever a caller froze
-        opt = torch.optim.Adam(member.parameters(), lr, weight_decay=1e-4)
-        decay = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
-        losses = []
-        for _ in range(steps):
-            idx = torch.randint(0, len(xs), (min(batch_size, len(xs)),), generator=gen)
-            loss = nn.functional.smooth_l1_loss(member(xs[idx])[:, 0], ys[idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            decay.step()
-            losses.append(float(loss.detach()))
-        out.append(sum(losses[-100:]) / len(losses[-100:]))
+
+        def batch_loss(idx, member=member):
+            return nn.functional.smooth_l1_loss(member(xs[idx])[:, 0], ys[idx])
+
+        out.append(fit_mlp(member, batch_loss, len(xs), steps, batch_size, lr, seed + k, 1e-4))
     return out
 
 
@@ -425,14 +411,7 @@ def fit_end_stage(
     Raises:
         ValueError: shapes that do not fit, NaN / inf, or no ends.
     """
-    if features.dim() != 2 or features.shape[1] != NUM_FEATURES:
-        raise ValueError(f"features must have shape (S, {NUM_FEATURES}), got {tuple(features.shape)}")
-    if moves.shape != (features.shape[0],):
-        raise ValueError(f"moves must have shape ({features.shape[0]},), got {tuple(moves.shape)}")
-    if len(features) == 0:
-        raise ValueError("features must hold at least one end")
-    if not (torch.isfinite(features).all() and torch.isfinite(moves).all()):
-        raise ValueError("features and moves must be finite")
+    check_table(features, NUM_FEATURES, moves, "moves", "end")
     x = features.to(stage.mean.dtype)
     mean, std = x.mean(0), x.std(0, correction=0) + 1e-6
     xs, ys = (x - mean) / std, moves.to(x.dtype).clamp(-MAX_MOVE_M, MAX_MOVE_M)

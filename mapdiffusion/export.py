@@ -20,6 +20,7 @@ import os
 import torch
 from torch import nn
 
+from mapdiffusion import trust_steps
 from mapdiffusion._optional import require
 from mapdiffusion._validation import check_mask, check_tensor
 from mapdiffusion.denoisers.trust import ONLINE, REFINED, SMOOTHED_REFINED
@@ -115,7 +116,7 @@ class RefineProgram(nn.Module):
         z = model.codec.encode(x)
         masks = (element_mask, point_mask, element_class)
         hold = choice = spread = first = None
-        if model.trust is not None:  # the verdict at the deterministic start (MapDiffusion._judge)
+        if model.trust is not None:  # the verdict at the deterministic start (trust_steps.judge)
             first = self._x0_hat(z, 0, *masks)
             logits, log_spread = model.trust(z, first - z, element_mask, point_mask, element_class)
             spread = torch.exp(log_spread).masked_fill(~point_mask, 0.0)
@@ -130,7 +131,11 @@ class RefineProgram(nn.Module):
                 xs = x0
             else:
                 xs = x0 + self.step_coef[i].to(xs.dtype) * ((xs - x0) / self.sigma[i].to(xs.dtype))
-        latent = xs if choice is None else model._pick(model._candidates(z, xs, point_mask), choice)
+        latent = (
+            xs
+            if choice is None
+            else trust_steps.pick(trust_steps.candidates(model, z, xs, point_mask), choice)
+        )
         refined = torch.where(point_mask[..., None], model.codec.apply_refinement(x, z, latent), online)
         if choice is None:
             return refined

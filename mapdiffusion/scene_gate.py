@@ -21,11 +21,10 @@ Positions are the first two input channels, in metres (a Cartesian codec).
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 
+from mapdiffusion._fitting import check_table, fit_mlp
 from mapdiffusion._validation import check_mask
 from mapdiffusion.denoisers.trust import ONLINE, SMOOTHED_ONLINE, TrustConfig
 
@@ -191,12 +190,7 @@ def fit_scene_gate(
     Raises:
         ValueError: shapes that do not fit, NaN / inf features, or labels of one class only.
     """
-    if features.dim() != 2 or features.shape[1] != NUM_FEATURES:
-        raise ValueError(f"features must have shape (S, {NUM_FEATURES}), got {tuple(features.shape)}")
-    if truncated.shape != (features.shape[0],):
-        raise ValueError(f"truncated must have shape ({features.shape[0]},), got {tuple(truncated.shape)}")
-    if not torch.isfinite(features).all():
-        raise ValueError("features must be finite")
+    check_table(features, NUM_FEATURES, truncated, "truncated", "map")
     y = truncated.to(torch.bool)
     if y.all() or not y.any():
         raise ValueError("truncated must hold both truncated and untruncated maps")
@@ -205,25 +199,11 @@ def fit_scene_gate(
     xs, ys = (x - mean) / std, y.to(x.dtype)
     out = []
     for k, member in enumerate(gate.members):
-        gen = torch.Generator().manual_seed(seed + k)
-        for layer in member:
-            if isinstance(layer, nn.Linear):
-                bound = 1 / math.sqrt(layer.in_features)
-                with torch.no_grad():
-                    layer.weight.uniform_(-bound, bound, generator=gen)
-                    layer.bias.uniform_(-bound, bound, generator=gen)
-        # trainable whatever a caller froze (train-refiner's spread stage freezes all but the spread)
-        member.requires_grad_(True)
-        opt = torch.optim.Adam(member.parameters(), lr, weight_decay=1e-4)
-        losses = []
-        for _ in range(steps):
-            idx = torch.randint(0, len(xs), (min(batch_size, len(xs)),), generator=gen)
-            loss = nn.functional.binary_cross_entropy_with_logits(member(xs[idx])[:, 0], ys[idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            losses.append(float(loss.detach()))
-        out.append(sum(losses[-100:]) / len(losses[-100:]))
+
+        def batch_loss(idx, member=member):
+            return nn.functional.binary_cross_entropy_with_logits(member(xs[idx])[:, 0], ys[idx])
+
+        out.append(fit_mlp(member, batch_loss, len(xs), steps, batch_size, lr, seed + k, 1e-4, cosine=False))
     with torch.no_grad():
         gate.mean.copy_(mean)
         gate.std.copy_(std)

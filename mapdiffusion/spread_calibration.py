@@ -27,6 +27,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from mapdiffusion._fitting import check_table, fit_mlp
 from mapdiffusion.denoisers.trust import CANDIDATES
 
 NUM_CLASSES = 4
@@ -122,38 +123,17 @@ def fit_spread_calibrator(
     Raises:
         ValueError: shapes that do not fit, NaN / inf, or no points.
     """
-    if features.dim() != 2 or features.shape[1] != NUM_FEATURES:
-        raise ValueError(f"features must have shape (S, {NUM_FEATURES}), got {tuple(features.shape)}")
-    if errors.shape != (features.shape[0],):
-        raise ValueError(f"errors must have shape ({features.shape[0]},), got {tuple(errors.shape)}")
-    if len(features) == 0:
-        raise ValueError("features must hold at least one point")
-    if not (torch.isfinite(features).all() and torch.isfinite(errors).all()):
-        raise ValueError("features and errors must be finite")
+    check_table(features, NUM_FEATURES, errors, "errors", "point")
     x = features.detach().to(calibrator.mean.dtype)
     e2 = errors.detach().to(x.dtype) ** 2
-    gen = torch.Generator().manual_seed(seed)
-    for layer in calibrator.net:
-        if isinstance(layer, nn.Linear):
-            bound = 1 / layer.in_features**0.5
-            with torch.no_grad():
-                layer.weight.uniform_(-bound, bound, generator=gen)
-                layer.bias.uniform_(-bound, bound, generator=gen)
     with torch.no_grad():
         calibrator.mean.copy_(x.mean(0))
         calibrator.std.copy_(x.std(0, correction=0) + 1e-6)
-    calibrator.net.requires_grad_(True)
-    opt = torch.optim.Adam(calibrator.net.parameters(), lr)
-    decay = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
-    losses = []
-    for _ in range(steps):
-        idx = torch.randint(0, len(x), (min(batch_size, len(x)),), generator=gen)
+
+    def batch_loss(idx):
         log_s = calibrator.log_spread(x[idx])
-        loss = (log_s + 0.5 * e2[idx] * torch.exp(-2 * log_s)).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        decay.step()
-        losses.append(float(loss.detach()))
+        return (log_s + 0.5 * e2[idx] * torch.exp(-2 * log_s)).mean()
+
+    loss = fit_mlp(calibrator.net, batch_loss, len(x), steps, batch_size, lr, seed)
     calibrator.fitted.fill_(True)
-    return sum(losses[-100:]) / len(losses[-100:])
+    return loss
