@@ -15,6 +15,9 @@ smoothing) for every element of the map; an open one leaves the head's verdict a
 reads the online map alone, never the denoiser, so it is fitted after training
 (:func:`fit_scene_gate`) on maps whose truncation is known, and a new place's maps look to it as
 its training maps did. An unfitted gate is open everywhere: a model with one refines as without.
+In a model with an end stage the gate is fitted on another label: whether the fitted stage mends
+the map (:func:`~mapdiffusion.bench.map_methods.stage_gain_labels`). The stage mends most offset
+maps too, and harms rotated, bent and correct ones.
 
 Positions are the first two input channels, in metres (a Cartesian codec).
 """

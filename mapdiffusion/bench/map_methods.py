@@ -260,6 +260,9 @@ GATE_DRAWS = 6
 GATE_CLEAN_FRACTION = 0.15
 """Their share of correct maps; the rest draw one of six conditions (each component alone, or all)
 at a severity ~U(0.25, 2), with false positives as in evaluation (chosen on place-held-out validation)."""
+GATE_GAIN_MARGIN_M = 0.0
+"""With an end stage the gate learns to open on the maps whose ends, moved by the fitted stage,
+lower the map's mean per-point L2 by more than this (m): :func:`stage_gain_labels`."""
 
 
 @dataclass(frozen=True)
@@ -273,6 +276,9 @@ class FitSets:
     truncated: torch.Tensor
     end_features: torch.Tensor | None = None
     end_moves: torch.Tensor | None = None
+    maps: tuple | None = None
+    """With ends: each map's ``(online (1, N, P, 2), its element mask (1, N), classes (1, N),
+    the ground truth (1, n, P, 2), the slots valid in both (1, n))``, for :func:`stage_gain_labels`."""
 
 
 def fit_sets(
@@ -291,7 +297,7 @@ def fit_sets(
 
     rng = np.random.default_rng(seed)
     conditions = ["offset", "rotation", "bending", "jitter", "truncation", "all"]
-    feats, truncated, end_feats, end_moves = [], [], [], []
+    feats, truncated, end_feats, end_moves, maps = [], [], [], [], []
     n = patches.gt.shape[1]
     for _ in range(num_draws):
         for b in range(len(patches)):
@@ -308,13 +314,44 @@ def fit_sets(
                 source = np.clip(info.source_index, 0, None)
                 classes = np.where(mask, patches.classes[b][source], 0)
                 f, ok = end_features(x, m, torch.as_tensor(classes[None]))
-                keep = ok[:, :n] & torch.as_tensor(patches.mask[b][None])
+                gt_mask = torch.as_tensor(patches.mask[b][None])
+                keep = ok[:, :n] & gt_mask
                 gt = torch.as_tensor(patches.gt[b][None], dtype=torch.float32)
                 end_feats.append(f[:, :n][keep].reshape(-1, f.shape[-1]))
                 end_moves.append(ideal_end_moves(x[:, :n], gt)[keep].reshape(-1))
+                maps.append((x, m, torch.as_tensor(classes[None]), gt, gt_mask & m[:, :n]))
     if not ends:
         return FitSets(torch.cat(feats), torch.tensor(truncated))
-    return FitSets(torch.cat(feats), torch.tensor(truncated), torch.cat(end_feats), torch.cat(end_moves))
+    return FitSets(
+        torch.cat(feats), torch.tensor(truncated), torch.cat(end_feats), torch.cat(end_moves), tuple(maps)
+    )
+
+
+def stage_gain_labels(stage, sets: FitSets, margin: float = GATE_GAIN_MARGIN_M) -> torch.Tensor:
+    """``(S,)`` bool: whether moving each of ``sets``' maps' ends with the fitted end ``stage``
+    lowers the map's mean per-point L2 (m, over the slots valid in both) by more than ``margin``.
+
+    The label the gate is fitted on when the model has an end stage. Truncation was the label
+    before: but the stage also mends most offset maps (their junction gaps look cut) and harms
+    rotated, bent and correct ones, so "does moving the ends help this map" is what the gate is for
+    (``docs/benchmarks.md``, session 28).
+    """
+    from mapdiffusion.end_stage import move_ends
+
+    if sets.maps is None:
+        raise ValueError("sets must hold the maps: build them with fit_sets(..., ends=True)")
+    out = []
+    with torch.no_grad():
+        for x, m, classes, gt, joint in sets.maps:
+            if not bool(joint.any()):
+                out.append(False)
+                continue
+            moved = move_ends(x, stage.moves(x, m, classes))
+            n = gt.shape[1]
+            before = (x[:, :n] - gt).norm(dim=-1)[joint].mean()
+            after = (moved[:, :n] - gt).norm(dim=-1)[joint].mean()
+            out.append(bool(before - after > margin))
+    return torch.tensor(out, dtype=torch.bool)
 
 
 def gate_training_set(
@@ -329,22 +366,17 @@ def gate_training_set(
 def fit_gate(
     model: MapDiffusion, gate_set: FitSets | tuple[torch.Tensor, torch.Tensor], seed: int = 0
 ) -> None:
-    """Fit ``model``'s scene gate on :func:`fit_sets`'s maps, and its end stage where it has one
-    (neither reads the denoiser)."""
+    """Fit ``model``'s end stage on :func:`fit_sets`'s ends where it has one, then its scene gate
+    on the same maps: on whether the fitted stage mends each map (:func:`stage_gain_labels`) with
+    an end stage, on whether it is truncated without (neither reads the denoiser)."""
     from mapdiffusion.end_stage import fit_end_stage
     from mapdiffusion.scene_gate import fit_scene_gate
 
     if not isinstance(gate_set, FitSets):
         gate_set = FitSets(*gate_set)
-    start = time.perf_counter()
-    losses = fit_scene_gate(model.scene_gate, gate_set.gate_features, gate_set.truncated, seed=seed)
-    log.info(
-        "scene gate fitted in %.0f s, final losses %s",
-        time.perf_counter() - start,
-        [round(x, 4) for x in losses],
-    )
+    labels = gate_set.truncated
     if model.end_stage is not None:
-        if gate_set.end_features is None:
+        if gate_set.end_features is None or gate_set.maps is None:
             raise ValueError("the model has an end stage: fit it on fit_sets(..., ends=True)")
         start = time.perf_counter()
         losses = fit_end_stage(model.end_stage, gate_set.end_features, gate_set.end_moves, seed=seed)
@@ -354,6 +386,15 @@ def fit_gate(
             time.perf_counter() - start,
             [round(x, 4) for x in losses],
         )
+        labels = stage_gain_labels(model.end_stage, gate_set)
+        log.info("the stage mends %.2f of the gate's maps", float(labels.float().mean()))
+    start = time.perf_counter()
+    losses = fit_scene_gate(model.scene_gate, gate_set.gate_features, labels, seed=seed)
+    log.info(
+        "scene gate fitted in %.0f s, final losses %s",
+        time.perf_counter() - start,
+        [round(x, 4) for x in losses],
+    )
 
 
 SPREAD_LR_FACTOR = 3.0

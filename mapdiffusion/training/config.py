@@ -218,7 +218,7 @@ FIELD_DOCS = {
     "model.loss_reduction": "'mean' over valid points or 'sum' per scene (see MapDiffusionConfig)",
     "model.end_stage": "with model.scene_gate: add the end stage (where the gate opens, each element's online side with its ends moved to where the stage puts them), fitted with the gate",
     "model.spread_calibrator": "with model.trust: add the spread calibrator (one model of each returned point's error), fitted last on the training pairs the refiner returns",
-    "model.scene_gate": "with model.trust: add the scene gate (keeps the online side of the head's choice on maps it judges untruncated), fitted after training on the data folder's simulated maps; a paired-file run leaves it unfitted (open)",
+    "model.scene_gate": "with model.trust: add the scene gate (keeps the online side of the head's choice on maps it judges untruncated, or with model.end_stage on maps the stage would not mend), fitted after training on the data folder's simulated maps; a paired-file run leaves it unfitted (open)",
     "data.root": "(a) a data folder of any layout the readers know; online maps are simulated",
     "data.online": "(b) an online result file (MapTR nuscmap_results.json / StreamMapNet submission_vector.json)",
     "data.ground_truth": "(b) the matching ground truth: the same layout, or MapTR's GT file ({'GTs': ...})",

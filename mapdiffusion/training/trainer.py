@@ -21,9 +21,10 @@
   fits it (:func:`~mapdiffusion.bench.map_methods.gate_training_set`); the report gives its open
   rates on the validation scenes. A paired-file run does not know which of its maps are truncated
   and leaves the gate unfitted, so open everywhere.
-* **End stage.** With ``model.end_stage`` it is fitted with the gate, on the same maps' ends
-  (:func:`~mapdiffusion.bench.map_methods.fit_sets`); a paired-file run leaves it unfitted too (it
-  acts where the gate opens). Unlike ``bench-map``, the spread stage runs before both, so the
+* **End stage.** With ``model.end_stage`` it is fitted first, on the same maps' ends
+  (:func:`~mapdiffusion.bench.map_methods.fit_sets`), and the gate then learns to open on the maps
+  the fitted stage mends (:func:`~mapdiffusion.bench.map_methods.stage_gain_labels`); a paired-file
+  run leaves it unfitted too (it acts where the gate opens). Unlike ``bench-map``, the spread stage runs before both, so the
   spread was trained on the maps the head returns without them.
 
 The data order is a pure function of ``(seed, epoch)``, so the data position is the step count.
@@ -458,11 +459,13 @@ END_STAGE_STEPS = 3000
 def fit_gate_on_pairs(
     model: MapDiffusion, train: TrainingPairs, val: TrainingPairs | None, seed: int
 ) -> dict:
-    """Fit ``model``'s scene gate (and its end stage, on the same maps) on simulated maps of the
-    training scenes' patches and report it: whether it was fitted (and why not), its maps, the ends
-    the end stage was fitted on, its open rates on the validation scenes' truncated and untruncated
-    maps, and the validation metric with the gate and the end stage (``val_l2_m``)."""
-    from mapdiffusion.bench.map_methods import fit_sets, gate_training_set
+    """Fit ``model``'s end stage and then its scene gate on simulated maps of the training scenes'
+    patches (the gate on whether the fitted stage mends each map, or without a stage on whether it
+    is truncated: :func:`~mapdiffusion.bench.map_methods.fit_gate`) and report it: whether it was
+    fitted (and why not), its maps, the share the stage mends, the ends the end stage was fitted
+    on, its open rates on the validation scenes' truncated and untruncated maps, and the validation
+    metric with the gate and the end stage (``val_l2_m``)."""
+    from mapdiffusion.bench.map_methods import fit_sets, gate_training_set, stage_gain_labels
     from mapdiffusion.end_stage import fit_end_stage
     from mapdiffusion.scene_gate import fit_scene_gate
 
@@ -473,16 +476,20 @@ def fit_gate_on_pairs(
     start = time.perf_counter()
     ends = model.end_stage is not None
     sets = fit_sets(at_most(train.patches, GATE_PATCHES, seed), seed=seed, ends=ends)
-    truncated = sets.truncated
-    if bool(truncated.all()) or not bool(truncated.any()):
-        why = f"its {len(truncated)} training maps hold one class only"
-        log.info("scene gate not fitted (%s)", why)
-        return {"fitted": False, "why": why}
-    fit_scene_gate(model.scene_gate, sets.gate_features, truncated, seed=seed)
-    report = {"fitted": True, "maps": len(truncated), "truncated_share": float(truncated.float().mean())}
-    if ends and len(sets.end_moves):  # the end stage, on the same maps' ends
+    truncated, report = sets.truncated, {}
+    labels = truncated
+    if ends and len(sets.end_moves):  # the end stage first, on the same maps' ends; the gate
         fit_end_stage(model.end_stage, sets.end_features, sets.end_moves, END_STAGE_STEPS, seed=seed)
         report["end_stage_ends"] = len(sets.end_moves)
+        labels = stage_gain_labels(model.end_stage, sets)  # then opens where it mends the map
+    if bool(labels.all()) or not bool(labels.any()):
+        why = f"its {len(labels)} training maps hold one class only"
+        log.info("scene gate not fitted (%s)", why)
+        return {"fitted": False, "why": why, **report}
+    fit_scene_gate(model.scene_gate, sets.gate_features, labels, seed=seed)
+    report.update(fitted=True, maps=len(truncated), truncated_share=float(truncated.float().mean()))
+    if labels is not truncated:
+        report["mended_share"] = float(labels.float().mean())
     if val is not None:  # a folder's held-out scenes: their patches, and the metric with the gate
         vf, vt = gate_training_set(at_most(val.patches, GATE_PATCHES, seed + 1), seed=seed + 1)
         opened = model.scene_gate.probability_of(vf) > model.scene_gate.threshold

@@ -1,3 +1,4 @@
+import copy
 import dataclasses
 import math
 
@@ -248,6 +249,15 @@ def test_the_end_stage_is_fitted_on_the_gate_s_maps_and_the_quality_run_scores_i
         mm.fit_gate(model, (feats, truncated))
     mm.fit_gate(model, sets)
     assert bool(model.scene_gate.fitted) and bool(model.end_stage.fitted)
+    # the gate learns where the fitted stage mends the map, not where it is truncated
+    from mapdiffusion.scene_gate import fit_scene_gate
+
+    labels = mm.stage_gain_labels(model.end_stage, sets)
+    assert labels.shape == sets.truncated.shape and labels.any() and not labels.all()
+    by_hand = copy.deepcopy(model.scene_gate)
+    fit_scene_gate(by_hand, sets.gate_features, labels, seed=0)
+    for name, value in by_hand.state_dict().items():
+        torch.testing.assert_close(model.scene_gate.state_dict()[name], value)
     online = patches.gt + 0.3
     args = (patches, online, patches.mask, patches.classes, "deterministic", 1)
     no_ends = map_bench._without_ends(method)
@@ -296,3 +306,29 @@ def test_the_spread_calibrator_is_fitted_last_on_severity_1_maps_and_changes_the
     map_bench._spread_stage(None, twin, None, None, None, cfg, None)
     assert fitted == ["t+gate+ends"]
     assert [m.spread_calibrator for m in BenchConfig.quality().methods] == [True]
+
+
+def test_a_map_is_labelled_mended_where_moving_its_ends_lowers_its_error():
+    from mapdiffusion.end_stage import ideal_end_moves
+
+    patches = _patches_with_agents()
+    sets = mm.fit_sets(patches, num_draws=4, seed=0, ends=True)
+    assert len(sets.maps) == len(sets.truncated)
+
+    class Oracle:  # the ground truth's moves, on the slots the ground truth has
+        def moves(self, x, m, classes):
+            moves = torch.zeros(*x.shape[:2], 2)
+            gt = next(g for y, _, _, g, _ in sets.maps if y is x)
+            moves[:, : gt.shape[1]] = ideal_end_moves(x[:, : gt.shape[1]], gt)
+            return moves * m[..., None]
+
+    class Still:
+        def moves(self, x, m, classes):
+            return torch.zeros(*x.shape[:2], 2)
+
+    assert not mm.stage_gain_labels(Still(), sets).any()  # moving nothing mends nothing
+    mended = mm.stage_gain_labels(Oracle(), sets)
+    assert mended[sets.truncated].float().mean() > 0.9  # a cut map is mended by its true ends
+    assert not mm.stage_gain_labels(Oracle(), sets, margin=1e3).any()
+    with pytest.raises(ValueError, match="ends=True"):
+        mm.stage_gain_labels(Still(), mm.fit_sets(patches, num_draws=1, seed=0))

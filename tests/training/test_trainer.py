@@ -247,7 +247,7 @@ def test_refine_writes_a_spread_and_refuses_without_a_head(tmp_path):
 def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_leaves_it_open(
     tmp_path, monkeypatch
 ):
-    from mapdiffusion.bench.map_methods import fit_sets, gate_training_set
+    from mapdiffusion.bench.map_methods import fit_sets, stage_gain_labels
     from mapdiffusion.end_stage import EndStage, fit_end_stage
     from mapdiffusion.scene_gate import SceneGate, fit_scene_gate
     from mapdiffusion.training import DataSpec, pairs_from_folder, trainer
@@ -276,11 +276,7 @@ def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_
     pairs = pairs_from_folder(DataSpec(root=str(root), draws=2), tmp_path / "cache")
     train, val = pairs.split(0.5, 0)
     assert set(train.patches.scenes) == set(train.groups) and not set(val.patches.scenes) & set(train.groups)
-    expected = SceneGate()
-    fit_scene_gate(expected, *gate_training_set(train.patches, seed=0), seed=0)
-    for name, value in expected.state_dict().items():
-        torch.testing.assert_close(gate.state_dict()[name], value)
-    # the end stage, fitted on the same maps' ends
+    # the end stage first, on the same maps' ends; then the gate, on the maps it mends
     stage = load_checkpoint(result.refiner).end_stage
     sets = fit_sets(train.patches, seed=0, ends=True)
     assert bool(stage.fitted) and report["end_stage_ends"] == len(sets.end_moves) > 0
@@ -288,6 +284,12 @@ def test_a_folder_run_fits_the_scene_gate_on_its_training_scenes_and_a_file_run_
     fit_end_stage(by_hand, sets.end_features, sets.end_moves, 40, seed=0)
     for name, value in by_hand.state_dict().items():
         torch.testing.assert_close(stage.state_dict()[name], value)
+    labels = stage_gain_labels(by_hand, sets)
+    assert report["mended_share"] == pytest.approx(float(labels.float().mean()))
+    expected = SceneGate()
+    fit_scene_gate(expected, sets.gate_features, labels, seed=0)
+    for name, value in expected.state_dict().items():
+        torch.testing.assert_close(gate.state_dict()[name], value)
     # a folder with more patches than GATE_PATCHES fits on that many of them
     monkeypatch.setattr(trainer, "GATE_PATCHES", 2)
     model = load_checkpoint(result.refiner)
