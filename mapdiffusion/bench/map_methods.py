@@ -329,13 +329,9 @@ def fit_sets(
 
 def stage_gain_labels(stage, sets: FitSets, margin: float = GATE_GAIN_MARGIN_M) -> torch.Tensor:
     """``(S,)`` bool: whether moving each of ``sets``' maps' ends with the fitted end ``stage``
-    lowers the map's mean per-point L2 (m, over the slots valid in both) by more than ``margin``.
-
-    The label the gate is fitted on when the model has an end stage. Truncation was the label
-    before: but the stage also mends most offset maps (their junction gaps look cut) and harms
-    rotated, bent and correct ones, so "does moving the ends help this map" is what the gate is for
-    (``docs/benchmarks.md``, session 28).
-    """
+    lowers the map's mean per-point L2 (m, over the slots valid in both) by more than ``margin``:
+    the gate's label with an end stage, which also mends most offset maps and harms rotated, bent
+    and correct ones (``docs/benchmarks.md``, session 28)."""
     from mapdiffusion.end_stage import move_ends
 
     if sets.maps is None:
