@@ -434,26 +434,19 @@ def fit_spread(
     _check_steps(steps)
     flags = spread_only(model)
     try:
-        return train_model(
-            model,
-            method,
-            patches,
-            online,
-            joint,
-            steps,
-            batch_size,
-            lr,
-            seed,
-            progress,
-            deterministic_fraction,
-        )
+        args = (patches, online, joint, steps, batch_size, lr, seed, progress, deterministic_fraction)
+        return train_model(model, method, *args)
     finally:
         for name, p in model.named_parameters():
             p.requires_grad_(flags[name])
 
 
-CALIBRATION_PATCHES = 400
-"""Training patches whose simulated maps the spread calibrator is fitted on (one map each)."""
+CALIBRATION_PATCHES = 1200
+"""At most this many training patches (``--quality`` has 650: all) give the calibrator's maps, one
+per condition: 400 of them moved its validation Spearman by 0.05 between two draws, all by 0.003."""
+CALIBRATION_COMPONENTS = ("all", "offset", "rotation", "bending", "jitter", "truncation")
+"""Their error conditions: fitted on ``"all"`` alone, a calibrator gives every map one scale (a
+rotation alone 1.0 m for an error of 0.15 m) and cannot rank what a single component does."""
 
 
 @torch.no_grad()
@@ -464,43 +457,43 @@ def calibration_set(
     severity: float = 1.0,
     seed: int = 0,
     num_patches: int = CALIBRATION_PATCHES,
+    components: tuple[str, ...] = CALIBRATION_COMPONENTS,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """What the spread calibrator reads of every ground-truth point of the maps ``model`` returns
-    for one simulated online map of (at most ``num_patches`` of) ``patches`` at ``severity``, all
-    components, and each point's error: ``(S, NUM_FEATURES)``, ``(S,)`` (m)."""
+    for (at most ``num_patches`` of) ``patches``, one simulated online map at ``severity`` per
+    component of ``components`` (``"all"`` or one of the simulator's), and each point's error:
+    ``(S, NUM_FEATURES)``, ``(S,)`` (m)."""
     from mapdiffusion.bench.map_data import simulate
 
     if model.spread_calibrator is None:
         raise ValueError(f"calibration_set needs a model with a spread calibrator; {method.name} has none")
     pick = np.random.default_rng(seed).permutation(len(patches))[:num_patches]
     sub = patches.subset(np.sort(pick))
-    sim = simulate(sub, severity, "all", seed=seed)
     n = sub.gt.shape[1]
     feats, errs = [], []
-    for sl, k, x, kw in _batch_inputs(method, sub, sim.online, sim.online_mask, sim.classes, 64):
-        res = model.refine(x, scene_gate=method.scene_gate, end_stage=method.end_stage, **kw)
-        k = min(k, n)
-        joint = torch.as_tensor(sim.joint[sl, :k])
-        err = (res.refined[:, :k] - torch.as_tensor(sub.gt[sl, :k])).norm(dim=-1)
-        feats.append(res.spread_features[:, :k][joint].flatten(0, 1))
-        errs.append(err[joint].flatten())
+    for ci, component in enumerate(components):
+        sim = simulate(sub, severity, component, seed=seed + ci)
+        for sl, k, x, kw in _batch_inputs(method, sub, sim.online, sim.online_mask, sim.classes, 64):
+            res = model.refine(x, scene_gate=method.scene_gate, end_stage=method.end_stage, **kw)
+            k = min(k, n)
+            joint = torch.as_tensor(sim.joint[sl, :k])
+            err = (res.refined[:, :k] - torch.as_tensor(sub.gt[sl, :k])).norm(dim=-1)
+            feats.append(res.spread_features[:, :k][joint].flatten(0, 1))
+            errs.append(err[joint].flatten())
     return torch.cat(feats), torch.cat(errs)
 
 
 def fit_calibrator(model: MapDiffusion, method: LearnedMethod, patches: PatchSet, seed: int = 0) -> None:
     """Fit ``model``'s spread calibrator on :func:`calibration_set`'s points (severity 1, the
-    mapper the benchmark scores: a calibrator learns the error of the maps it is fitted on)."""
+    mapper the benchmark scores, every component together and each alone: a calibrator learns the
+    error of the maps it is fitted on)."""
     from mapdiffusion.spread_calibration import fit_spread_calibrator
 
     start = time.perf_counter()
     features, errors = calibration_set(model, method, patches, seed=seed)
     loss = fit_spread_calibrator(model.spread_calibrator, features, errors, seed=seed)
-    log.info(
-        "spread calibrator fitted on %d points in %.0f s, final loss %.4f",
-        len(errors),
-        time.perf_counter() - start,
-        loss,
-    )
+    took = time.perf_counter() - start
+    log.info("spread calibrator fitted on %d points in %.0f s, final loss %.4f", len(errors), took, loss)
 
 
 def _track_inputs(agents: torch.Tensor, agent_mask: torch.Tensor) -> dict:

@@ -308,6 +308,23 @@ def test_the_spread_calibrator_is_fitted_last_on_severity_1_maps_and_changes_the
     assert [m.spread_calibrator for m in BenchConfig.quality().methods] == [True]
 
 
+def test_the_calibration_set_holds_every_component_together_and_each_alone():
+    patches = _patches_with_agents()  # 3 patches: every draw of patches takes them all
+    method = dataclasses.replace(mm.LearnedMethod("t+trust", "unet1d", trust=True), spread_calibrator=True)
+    model = mm.build_model(method, 5, 16, 1, smoothing=3.0)  # fresh: returns the online map
+
+    def points(components, seed):
+        return mm.calibration_set(model, method, patches, seed=seed, components=components)
+
+    both = points(("all", "rotation"), 3)
+    together, rotation = points(("all",), 3), points(("rotation",), 4)  # component i: seed + i
+    for got, a, b in zip(both, together, rotation):  # features, then errors
+        torch.testing.assert_close(got, torch.cat([a, b]), rtol=0, atol=0)
+    assert rotation[1].mean() < together[1].mean()  # a rotation alone is the smaller error
+    assert mm.CALIBRATION_COMPONENTS[0] == "all" and len(mm.CALIBRATION_COMPONENTS) == 6
+    assert len(mm.calibration_set(model, method, patches, seed=3)[1]) > len(both[1])  # the default: all six
+
+
 def test_a_map_is_labelled_mended_where_moving_its_ends_lowers_its_error():
     from mapdiffusion.end_stage import ideal_end_moves
 
