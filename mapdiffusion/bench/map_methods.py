@@ -467,6 +467,8 @@ def calibration_set(
 
     if model.spread_calibrator is None:
         raise ValueError(f"calibration_set needs a model with a spread calibrator; {method.name} has none")
+    if not components:
+        raise ValueError("components must name at least one error condition ('all' or a component), got ()")
     pick = np.random.default_rng(seed).permutation(len(patches))[:num_patches]
     sub = patches.subset(np.sort(pick))
     n = sub.gt.shape[1]

@@ -323,6 +323,10 @@ def test_the_calibration_set_holds_every_component_together_and_each_alone():
     assert rotation[1].mean() < together[1].mean()  # a rotation alone is the smaller error
     assert mm.CALIBRATION_COMPONENTS[0] == "all" and len(mm.CALIBRATION_COMPONENTS) == 6
     assert len(mm.calibration_set(model, method, patches, seed=3)[1]) > len(both[1])  # the default: all six
+    with pytest.raises(ValueError, match="components"):
+        points((), 3)
+    with pytest.raises(ValueError, match="wobble"):
+        points(("all", "wobble"), 3)
 
 
 def test_a_map_is_labelled_mended_where_moving_its_ends_lowers_its_error():
