@@ -24,8 +24,8 @@
 * **End stage.** With ``model.end_stage`` it is fitted first, on the same maps' ends
   (:func:`~mapdiffusion.bench.map_methods.fit_sets`), and the gate then learns to open on the maps
   the fitted stage mends (:func:`~mapdiffusion.bench.map_methods.stage_gain_labels`); a paired-file
-  run leaves it unfitted too (it acts where the gate opens). Unlike ``bench-map``, the spread stage runs before both, so the
-  spread was trained on the maps the head returns without them.
+  run leaves it unfitted too (it acts where the gate opens). Unlike ``bench-map``, the spread stage
+  runs before both, so the spread was trained on the maps the head returns without them.
 
 The data order is a pure function of ``(seed, epoch)``, so the data position is the step count.
 """
