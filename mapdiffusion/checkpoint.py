@@ -69,5 +69,18 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"):
             f"{FORMAT_VERSION} (written by mapdiffusion {meta['library_version']}); upgrade mapdiffusion"
         )
     model = MapDiffusion(MapDiffusionConfig.from_dict(meta["config"]))
-    model.load_state_dict(load_file(str(path), device=str(map_location)))
+    state = load_file(str(path), device=str(map_location))
+    expected = model.state_dict()
+    stale = [
+        f"{k} {tuple(v.shape)} (this library: {tuple(expected[k].shape)})"
+        for k, v in state.items()
+        if k in expected and v.shape != expected[k].shape
+    ]
+    if stale:
+        raise ValueError(
+            f"{path} was written by mapdiffusion {meta['library_version']}, whose layers differ in shape "
+            f"from this library's: {'; '.join(stale[:4])}{' ...' if len(stale) > 4 else ''}. Load it with "
+            "that version, or train (or refit) those parts again: see CHANGELOG.md"
+        )
+    model.load_state_dict(state)
     return model.to(map_location)

@@ -10,6 +10,14 @@ ground truth is clipped too), the distance to the nearest endpoint of another el
 features (:func:`end_gap_features`) are the histogram of those distances, the share of ends that
 touch another element, the number of ends and their median gap; a few small MLPs read them.
 
+Where the gap points tells the errors apart at places the gate never saw. A cut end leaves the
+next element ahead of it, along its outward tangent; a rotation or a bend moves an end across the
+element; an offset moves both ends either way. So the features also hold the histogram of each
+gap's part across the end's tangent and the shares of gaps (of 0.25 m or more) that lie mostly
+ahead of the end or mostly behind it. Fitted without them on the places of one dataset, the gate
+opened on 6–9 % of the bent maps of the other, with them on 2 % (``docs/benchmarks.md``,
+session 30).
+
 A closed gate limits the trust head to the online side of its choice (the online element or its
 smoothing) for every element of the map; an open one leaves the head's verdict as it is. The gate
 reads the online map alone, never the denoiser, so it is fitted after training
@@ -34,7 +42,8 @@ from mapdiffusion.denoisers.trust import ONLINE, SMOOTHED_ONLINE, TrustConfig
 GAP_BINS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
 """Upper edges (m) of the gap histogram; gaps beyond the last fall in one more bin."""
 
-NUM_FEATURES = len(GAP_BINS) + 1 + 3
+NUM_FEATURES = 2 * (len(GAP_BINS) + 1) + 5
+_AHEAD_MIN_M = 0.25  # gaps this long or longer count as ahead of or behind their end
 _TOUCH_M = 0.5  # an end this close to any point of another element touches it
 _MEDIAN_CAP_M = 50.0
 _NO_NEIGHBOUR_M = 1e3  # the gap of an end with no other element in the map
@@ -51,10 +60,14 @@ def end_gap_features(
     """The gate's pooled features of each map: ``(B, N, P, D ≥ 2)`` → ``(B, NUM_FEATURES)``.
 
     For each end (first and last valid point) of a valid element farther than ``border_m`` from the
-    edge of ``crop`` ``((xmin, xmax), (ymin, ymax))`` (m), its gap is the distance to the nearest end
-    of another element. The features are the share of those ends in each bin of ``GAP_BINS`` (and
-    beyond), the share within 0.5 m of any point of another element, ``log(1 + ends)`` and the
-    median gap (capped at 50 m). A map with fewer than two elements or no such end gets zeros.
+    edge of ``crop`` ``((xmin, xmax), (ymin, ymax))`` (m), its gap is the vector to the nearest end
+    of another element, and its tangent points outward from the next valid point inward. The
+    features are the share of those ends in each bin of ``GAP_BINS`` (and beyond), the share within
+    0.5 m of any point of another element, ``log(1 + ends)``, the median gap (capped at 50 m); then
+    the share of ends in each bin by the gap's part across the tangent (the whole gap where the
+    element has one valid point), and the shares whose gap, at least 0.25 m long, lies more along
+    the tangent than across it, ahead of the end and behind it. A map with fewer than two elements
+    or no such end gets zeros.
     """
     if points.dim() != 4 or points.shape[-1] < 2:
         raise ValueError(f"points must have shape (B, N, P, D >= 2), got {tuple(points.shape)}")
@@ -69,17 +82,32 @@ def end_gap_features(
     valid = point_mask & element_mask[..., None]
     has = valid.any(-1)
     at = torch.arange(p, device=points.device)
-    first = torch.where(valid, at, p).amin(-1).clamp(max=p - 1)
-    last = torch.where(valid, at, -1).amax(-1).clamp(min=0)
-    ends = torch.cat(
-        [xy.gather(2, i[..., None, None].expand(-1, -1, 1, 2))[:, :, 0] for i in (first, last)], 1
-    )
+    forward = torch.where(valid, at, p).sort(-1).values.clamp(max=p - 1)  # valid indices first
+    backward = torch.where(valid, at, -1).sort(-1, descending=True).values.clamp(min=0)
+    second = (valid.sum(-1) > 1).long()  # the next valid point inward, where there is one
+    index = [forward[..., 0], backward[..., 0]]
+    inward = [forward.gather(-1, second[..., None])[..., 0], backward.gather(-1, second[..., None])[..., 0]]
+
+    def at_index(ids):
+        return torch.cat([xy.gather(2, i[..., None, None].expand(-1, -1, 1, 2))[:, :, 0] for i in ids], 1)
+
+    ends = at_index(index)
+    tangent = ends - at_index(inward)
+    length = tangent.norm(dim=-1, keepdim=True)
+    tangent = torch.where(length > 0, tangent / length.clamp(min=1e-12), 0.0)
     end_ok = torch.cat([has, has], dim=1)  # (B, 2N)
     owner = torch.arange(n, device=points.device).repeat(2)
     inf = torch.tensor(float("inf"), device=points.device)
     exact = "donot_use_mm_for_euclid_dist"  # the same distances whatever the element order
     gap = torch.cdist(ends, ends, compute_mode=exact)
-    gap = torch.where((owner[:, None] == owner[None, :])[None] | ~end_ok[:, None, :], inf, gap).amin(-1)
+    gap, nearest = torch.where((owner[:, None] == owner[None, :])[None] | ~end_ok[:, None, :], inf, gap).min(
+        -1
+    )
+    vector = ends.gather(1, nearest[..., None].expand(-1, -1, 2)) - ends
+    along = (vector * tangent).sum(-1)
+    across = (vector[..., 0] * tangent[..., 1] - vector[..., 1] * tangent[..., 0]).abs()
+    across = torch.where(length[..., 0] > 0, across, vector.norm(dim=-1))
+    across = torch.where(torch.isfinite(gap), across, _NO_NEIGHBOUR_M)  # no other end: gap as a whole
     flat = xy.reshape(b, n * p, 2)
     point_owner = torch.arange(n, device=points.device).repeat_interleave(p)
     near = torch.cdist(ends, flat, compute_mode=exact)
@@ -95,14 +123,23 @@ def end_gap_features(
     gap = gap.clamp(max=_NO_NEIGHBOUR_M)
     edges = torch.tensor(GAP_BINS, device=points.device, dtype=gap.dtype)
     bucket = torch.bucketize(gap, edges, right=True)  # bin k holds [edge_{k-1}, edge_k)
-    hist = (
-        torch.stack([(keep & (bucket == k)).sum(-1) for k in range(len(GAP_BINS) + 1)], -1) / denom[:, None]
-    )
+
+    def histogram(buckets):
+        return (
+            torch.stack([(keep & (buckets == k)).sum(-1) for k in range(len(GAP_BINS) + 1)], -1)
+            / denom[:, None]
+        )
+
+    hist = histogram(bucket)
+    side = histogram(torch.bucketize(across, edges, right=True))
+    far = keep & (gap >= _AHEAD_MIN_M)
+    ahead, behind = ((far & (sign * along > across)).sum(-1) / denom for sign in (1, -1))
     touch = (keep & (near < _TOUCH_M)).sum(-1) / denom
     ordered = torch.where(keep, gap.clamp(max=_MEDIAN_CAP_M), inf).sort(-1).values
     lo, hi = ((count - 1).clamp(min=0) // 2), (count // 2).clamp(max=2 * n - 1)
     median = (ordered.gather(1, lo[:, None]) + ordered.gather(1, hi[:, None]))[:, 0] / 2
-    feats = torch.cat([hist, touch[:, None], torch.log1p(count.to(xy.dtype))[:, None], median[:, None]], -1)
+    scalars = [touch, torch.log1p(count.to(xy.dtype)), median]
+    feats = torch.cat([hist, torch.stack(scalars, -1), side, torch.stack([ahead, behind], -1)], -1)
     usable = (has.sum(-1) >= 2) & (count > 0)
     return torch.where(usable[:, None], feats, torch.zeros_like(feats))
 

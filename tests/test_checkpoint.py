@@ -64,3 +64,25 @@ def test_foreign_file_is_refused(tmp_path):
     save_file({"w": torch.zeros(1)}, str(path))
     with pytest.raises(ValueError, match="not a mapdiffusion checkpoint"):
         MapDiffusion.load(path)
+
+
+def test_a_checkpoint_whose_layers_changed_shape_is_refused_by_name(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    from mapdiffusion import TrustConfig, cartesian
+
+    cfg = MapDiffusionConfig(
+        codec=cartesian(), denoiser=DenoiserConfig(hidden_dim=16, depth=1), trust=TrustConfig(scene_gate=True)
+    )
+    path = tmp_path / "m.safetensors"
+    MapDiffusion(cfg).save(path)
+    meta = read_metadata(path)
+    state = load_file(str(path))
+    key = "scene_gate.members.0.0.weight"
+    state[key] = state[key][:, :11].contiguous()  # a gate that read 11 features, as before the directional ones
+    meta.update(library_version="0.0.9", config=json.dumps(meta["config"]), extra=json.dumps(meta["extra"]))
+    save_file(state, str(path), metadata={k: str(v) for k, v in meta.items()})
+    with pytest.raises(
+        ValueError, match=r"mapdiffusion 0\.0\.9.*scene_gate\.members\.0\.0\.weight \(32, 11\)"
+    ):
+        MapDiffusion.load(path)

@@ -29,23 +29,39 @@ def _brute_force(points, element_mask, point_mask, crop=((-30, 30), (-15, 15)), 
         if len(els) < 2:
             out.append(np.zeros(NUM_FEATURES))
             continue
-        ends = [(k, e[j]) for k, e in enumerate(els) for j in (0, -1)]
+        # each end: its element, the point, the next point inward (None for a one-point element)
+        ends = [
+            (k, e[j], e[i] if len(e) > 1 else None) for k, e in enumerate(els) for j, i in ((0, 1), (-1, -2))
+        ]
         keep = [
-            (k, q)
-            for k, q in ends
+            (k, q, inner)
+            for k, q, inner in ends
             if min(q[0] - crop[0][0], crop[0][1] - q[0], q[1] - crop[1][0], crop[1][1] - q[1]) >= border
         ]
         if not keep:
             out.append(np.zeros(NUM_FEATURES))
             continue
-        gaps = [min(min(np.linalg.norm(q - r) for j, r in ends if j != k), 1e3) for k, q in keep]
+        gaps, across, ahead, behind = [], [], 0, 0
+        for k, q, inner in keep:
+            v = min((r - q for j, r, _ in ends if j != k), key=np.linalg.norm)
+            gaps.append(min(np.linalg.norm(v), 1e3))
+            if inner is None:
+                across.append(np.linalg.norm(v))
+                continue
+            t = (q - inner) / np.linalg.norm(q - inner)
+            along, side = v @ t, abs(v[0] * t[1] - v[1] * t[0])
+            across.append(side)
+            far = np.linalg.norm(v) >= 0.25
+            ahead, behind = ahead + (far and along > side), behind + (far and -along > side)
         touch = [
             min(np.linalg.norm(e - q, axis=-1).min() for j, e in enumerate(els) if j != k) < 0.5
-            for k, q in keep
+            for k, q, _ in keep
         ]
         hist = np.histogram(gaps, [0.0, *GAP_BINS, np.inf])[0] / len(keep)
         med = np.median(np.minimum(gaps, 50.0))
-        out.append(np.concatenate([hist, [np.mean(touch), np.log1p(len(keep)), med]]))
+        side = np.histogram(across, [0.0, *GAP_BINS, np.inf])[0] / len(keep)
+        scalars = [np.mean(touch), np.log1p(len(keep)), med]
+        out.append(np.concatenate([hist, scalars, side, [ahead / len(keep), behind / len(keep)]]))
     return np.stack(out)
 
 
@@ -57,20 +73,43 @@ def test_features_read_the_gaps_between_ends():
     assert f[0, 0] == pytest.approx(6 / 8)  # six ends meet another element's end
     assert f[0, len(GAP_BINS) + 1] == pytest.approx(6 / 8)  # and touch it
     assert f[1, 0] == 0 and f[1, 4] == pytest.approx(6 / 8)  # 3 m gaps: the [2, 4) m bin
-    assert f[0, -2] == pytest.approx(np.log1p(8)) and f[1, -1] == pytest.approx(3.0)
+    count, median = len(GAP_BINS) + 2, len(GAP_BINS) + 3
+    assert f[0, count] == pytest.approx(np.log1p(8)) and f[1, median] == pytest.approx(3.0)
+
+
+def test_features_tell_a_gap_ahead_of_an_end_from_one_across_it():
+    cut = _chain(3.0)  # each inner end's neighbour lies 3 m ahead along its tangent
+    sideways = _chain(0.0)
+    sideways[1::2, :, 1] += 1.5  # every other element moved 1.5 m across: ends meet side by side
+    f = end_gap_features(
+        torch.tensor(np.stack([cut, sideways]), dtype=torch.float32), torch.ones(2, 4, dtype=torch.bool)
+    )
+    side, (ahead, behind) = f[:, len(GAP_BINS) + 4 : -2], f[:, -2:].T
+    width = len(GAP_BINS) + 1
+    assert side.shape == (2, width) and f.shape[1] == 2 * width + 5
+    assert side[0, 0] == pytest.approx(1.0)  # nothing across
+    # the outer ends' nearest ends lie inward, behind them
+    assert ahead[0] == pytest.approx(6 / 8) and behind[0] == pytest.approx(2 / 8)
+    assert side[1, 3] == pytest.approx(1.0)  # every nearest end 1.5 m across: the [1, 2) m bin
+    assert ahead[1] == 0 and behind[1] == pytest.approx(2 / 8)
 
 
 def test_ends_on_the_crop_border_are_not_read():
     pts = torch.tensor(_chain(3.0, n=2, length=13.0), dtype=torch.float32)[None]  # from x = -16 to 13
     narrow = end_gap_features(pts, torch.ones(1, 2, dtype=torch.bool), crop=((-16.5, 13.5), (-15, 15)))
-    assert narrow[0, -2] == pytest.approx(np.log1p(2))  # the two outer ends lie within 1 m of the edge
+    assert narrow[0, len(GAP_BINS) + 2] == pytest.approx(
+        np.log1p(2)
+    )  # the two outer ends lie within 1 m of the edge
 
 
 def test_a_map_of_one_element_has_zero_features():
     pts = torch.tensor(_chain(0.0, n=2), dtype=torch.float32)[None]
     mask = torch.tensor([[True, False]])
     assert (end_gap_features(pts, mask) == 0).all()
-    assert end_gap_features(torch.zeros(2, 0, 5, 2), torch.zeros(2, 0, dtype=torch.bool)).shape == (2, 11)
+    assert end_gap_features(torch.zeros(2, 0, 5, 2), torch.zeros(2, 0, dtype=torch.bool)).shape == (
+        2,
+        NUM_FEATURES,
+    )
 
 
 def test_features_match_a_brute_force_count():
@@ -79,6 +118,9 @@ def test_features_match_a_brute_force_count():
     element_mask = rng.random((6, 7)) > 0.2
     point_mask = rng.random((6, 7, 5)) > 0.2
     point_mask[0] = True
+    point_mask[1] = np.arange(5) == 2  # one-point elements: no tangent
+    point_mask[2] = np.isin(np.arange(5), (1, 3))  # two points: the tangent runs from one to the other
+    element_mask[1:3] = True
     got = end_gap_features(torch.tensor(points), torch.tensor(element_mask), torch.tensor(point_mask))
     np.testing.assert_allclose(got.numpy(), _brute_force(points, element_mask, point_mask), atol=1e-5)
 
@@ -186,7 +228,7 @@ def test_bad_gate_settings_and_labels_are_refused():
     gate = SceneGate()
     with pytest.raises(ValueError, match="both truncated and untruncated"):
         fit_scene_gate(gate, torch.zeros(4, NUM_FEATURES), torch.ones(4, dtype=torch.bool))
-    with pytest.raises(ValueError, match=r"features must have shape \(S, 11\)"):
+    with pytest.raises(ValueError, match=rf"features must have shape \(S, {NUM_FEATURES}\)"):
         fit_scene_gate(gate, torch.zeros(4, 3), torch.ones(4, dtype=torch.bool))
     with pytest.raises(ValueError, match="points must have shape"):
         end_gap_features(torch.zeros(2, 3, 4), torch.ones(2, 3, dtype=torch.bool))

@@ -260,9 +260,10 @@ GATE_DRAWS = 6
 GATE_CLEAN_FRACTION = 0.15
 """Their share of correct maps; the rest draw one of six conditions (each component alone, or all)
 at a severity ~U(0.25, 2), with false positives as in evaluation (chosen on place-held-out validation)."""
-GATE_GAIN_MARGIN_M = 0.0
+GATE_GAIN_MARGIN_M = 0.02
 """With an end stage the gate learns to open on the maps whose ends, moved by the fitted stage,
-lower the map's mean per-point L2 by more than this (m): :func:`stage_gain_labels`."""
+lower the map's mean per-point L2 by more than this (m): :func:`stage_gain_labels`. At 0, 39 % of
+the jittered maps are labelled open for gains of millimetres (chosen on place-held-out validation)."""
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ from mapdiffusion.bench.map_bench import METHODS, BenchConfig
 from mapdiffusion.bench.map_data import AGENT_DIM, HISTORY_STEPS, PatchSet
 from mapdiffusion.bench.map_methods import _rotate
 from mapdiffusion.cli import build_parser
+from mapdiffusion.scene_gate import NUM_FEATURES
 from mapdiffusion.synthetic import synthetic_batch
 
 
@@ -211,7 +212,7 @@ def test_the_spread_stage_runs_for_the_refiners_with_a_spread_row_and_not_for_th
 def test_the_gate_is_fitted_on_labelled_draws_and_refine_set_applies_it_only_when_asked():
     patches = _patches_with_agents()
     feats, truncated = mm.gate_training_set(patches, num_draws=8, seed=0)
-    assert feats.shape == (24, 11) and truncated.shape == (24,) and truncated.any() and not truncated.all()
+    assert feats.shape == (24, NUM_FEATURES) and truncated.shape == (24,) and truncated.any() and not truncated.all()
     gated = mm.LearnedMethod("t+gate", "unet1d", trust=True, scene_gate=True)
     model = mm.build_model(gated, 5, 16, 1, smoothing=3.0)
     assert model.scene_gate is not None and not bool(model.scene_gate.fitted)
