@@ -122,16 +122,15 @@ def end_gap_features(
     denom = count.clamp(min=1).to(xy.dtype)
     gap = gap.clamp(max=_NO_NEIGHBOUR_M)
     edges = torch.tensor(GAP_BINS, device=points.device, dtype=gap.dtype)
-    bucket = torch.bucketize(gap, edges, right=True)  # bin k holds [edge_{k-1}, edge_k)
 
-    def histogram(buckets):
+    def histogram(values):  # bin k holds [edge_{k-1}, edge_k)
+        buckets = torch.bucketize(values, edges, right=True)
         return (
             torch.stack([(keep & (buckets == k)).sum(-1) for k in range(len(GAP_BINS) + 1)], -1)
             / denom[:, None]
         )
 
-    hist = histogram(bucket)
-    side = histogram(torch.bucketize(across, edges, right=True))
+    hist, side = histogram(gap), histogram(across)
     far = keep & (gap >= _AHEAD_MIN_M)
     ahead, behind = ((far & (sign * along > across)).sum(-1) / denom for sign in (1, -1))
     touch = (keep & (near < _TOUCH_M)).sum(-1) / denom
