@@ -83,8 +83,11 @@ class BenchConfig:
     ``quality()`` is no part of that budget: one refiner with the neighbour layer, trained 6× longer
     on 8 error draws per patch (chosen on place-held-out validation,
     ``benchmarks/map_place_validation.py``), with a trust head, a scene gate and an end stage (scored
-    with the stage off, and the gate, too), and its regression twin; over its 30-minute target
-    (3053 s when last timed, on a slow day; its trainings 2127 s of it).
+    with the stage off, and the gate, too), the gate, the stage and the calibrator fitted on 8
+    patches of each WOMD training scene too, and its regression twin; over its 30-minute target
+    (3053 s when last timed, on a slow day, its trainings 2127 s of it, before the WOMD patches:
+    their first build takes 321 s, cached after, and fitting the gate, stage and calibrator on them
+    about 830 s more on a slow day).
     """
 
     train_steps: int = 600
@@ -109,6 +112,10 @@ class BenchConfig:
     # the test split stays the named places either way, so runs with and without compare
     womd_train: bool = False
     max_womd_patches_per_scene: int = 20
+    # fit the stages fitted after training on this many patches of each WOMD training scene too,
+    # beside the training patches (0: on those alone): the scene gate and the end stage, which read
+    # the online map alone, and the spread calibrator, which learns the returned map's error
+    womd_fit_patches_per_scene: int = 0
 
     @classmethod
     def quick(cls) -> BenchConfig:
@@ -127,7 +134,13 @@ class BenchConfig:
 
     @classmethod
     def quality(cls) -> BenchConfig:
-        return cls(train_steps=3600, ablation_steps=3600, num_draws=8, methods=QUALITY_METHODS)
+        return cls(
+            train_steps=3600,
+            ablation_steps=3600,
+            num_draws=8,
+            methods=QUALITY_METHODS,
+            womd_fit_patches_per_scene=8,
+        )
 
 
 def _without_gate(method: mm.LearnedMethod) -> mm.LearnedMethod:
@@ -147,9 +160,12 @@ def _scores_spread(method: mm.LearnedMethod) -> bool:
     return not method.regression
 
 
-def _spread_stage(model, method, train, online, joint, cfg: BenchConfig, progress) -> None:
+def _spread_stage(
+    model, method, train, online, joint, cfg: BenchConfig, progress, calibration: PatchSet | None = None
+) -> None:
     """Fit the spread of a method with a trust head to the trained model (``cfg.spread_steps``),
-    then its spread calibrator, if it has one.
+    then its spread calibrator, if it has one, on ``calibration`` (:func:`_fit_patches`; default
+    ``train``).
 
     A method without a spread row (:func:`_scores_spread`: the regression twin) skips it; the stage
     never changes a choice.
@@ -161,7 +177,7 @@ def _spread_stage(model, method, train, online, joint, cfg: BenchConfig, progres
             model, method, train, online, joint, steps, cfg.batch_size, lr, cfg.seed + 1, progress, frac
         )
     if method.spread_calibrator and _scores_spread(method):  # last: it reads every other stage's output
-        mm.fit_calibrator(model, method, train, cfg.seed + 3)
+        mm.fit_calibrator(model, method, train if calibration is None else calibration, cfg.seed + 3)
 
 
 def _progress():
@@ -288,6 +304,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
             womd, cache, max_patches_per_scene=cfg.max_womd_patches_per_scene, seed=cfg.seed
         )
         train = concatenate_patch_sets([train, womd_patches])
+    fit_patches = _fit_patches(refs, train, cache, cfg)
     log.info("test scenes:")
     test = build_patch_set(
         split_scenes(refs, "test", womd=False),
@@ -337,9 +354,9 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         )
         if method.trust and method.scene_gate:  # before the spread stage: it learns the returned map's error
             ends = any(m.end_stage for m in cfg.methods)
-            gate_set = gate_set or mm.fit_sets(train, seed=cfg.seed, ends=ends)
+            gate_set = gate_set or mm.fit_sets(fit_patches, seed=cfg.seed, ends=ends)
             mm.fit_gate(model, gate_set, cfg.seed)
-        _spread_stage(model, method, train, online, joint, cfg, progress)
+        _spread_stage(model, method, train, online, joint, cfg, progress, fit_patches)
         models[method] = model
     # the ablation: the best core on a validation draw of the *training* patches, as a plain regressor
     val = simulate(
@@ -373,7 +390,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
     )
     if ablation.trust and ablation.scene_gate:
         mm.fit_gate(model, gate_set, cfg.seed)
-    _spread_stage(model, ablation, train, online, joint, cfg, progress)
+    _spread_stage(model, ablation, train, online, joint, cfg, progress, fit_patches)
     models[ablation] = model
     for method in [m for m in models if m.scene_gate and not m.regression]:  # the same model, views
         if method.end_stage:
@@ -393,12 +410,35 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         "trust_smoothing": smoothing,
         "best_method": best.name,
         "validation_l2_m": {m.name: v for m, v in val_l2.items()},
-        "num_patches": {"train": len(train), "test": len(test)},
+        "num_patches": {"train": len(train), "post_training_fits": len(fit_patches), "test": len(test)},
         "seconds": time.perf_counter() - started,
         "rows": rows,
     }
     (out / "results.json").write_text(json.dumps(result, indent=1, default=float))
     return result
+
+
+def _fit_patches(refs, train: PatchSet, cache: Path, cfg: BenchConfig) -> PatchSet:
+    """What the stages fitted after training (the scene gate, the end stage, the spread
+    calibrator) see: the training patches, and with ``cfg.womd_fit_patches_per_scene`` (unless the
+    WOMD scenes are in training already) that many patches of each WOMD training scene in ``refs``
+    too. The gate and the stage read the online map alone, so more kinds of place cost no
+    denoiser training. Fitted on the named places alone, the gate opens on 4-6 % of the correct,
+    rotated and bent maps of the WOMD validation scenes, and the refiner's all-components L2 there
+    is 1.268 m (online 1.488); fitted with them, 2-3 % and 1.153 m, and the calibrated spread's
+    Spearman correlation with the error rises from 0.279 to 0.322 (0.285 to 0.302 at the held-out
+    named places; ``docs/benchmarks.md``, session 31)."""
+    if not cfg.womd_fit_patches_per_scene or cfg.womd_train or not any(m.scene_gate for m in cfg.methods):
+        return train
+    womd = [r for r in split_scenes(refs, "train", strict=False) if r.kind == SourceKind.WOMD]
+    if not womd:
+        log.info(
+            "no WOMD training scenes: the stages after training are fitted on the training patches alone"
+        )
+        return train
+    log.info("WOMD training scenes for the stages fitted after training (%d):", len(womd))
+    extra = build_patch_set(womd, cache, max_patches_per_scene=cfg.womd_fit_patches_per_scene, seed=cfg.seed)
+    return concatenate_patch_sets([train, extra])
 
 
 def _figure(path: Path, patches: PatchSet, model, method, seed: int) -> None:

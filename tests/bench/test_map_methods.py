@@ -212,7 +212,12 @@ def test_the_spread_stage_runs_for_the_refiners_with_a_spread_row_and_not_for_th
 def test_the_gate_is_fitted_on_labelled_draws_and_refine_set_applies_it_only_when_asked():
     patches = _patches_with_agents()
     feats, truncated = mm.gate_training_set(patches, num_draws=8, seed=0)
-    assert feats.shape == (24, NUM_FEATURES) and truncated.shape == (24,) and truncated.any() and not truncated.all()
+    assert (
+        feats.shape == (24, NUM_FEATURES)
+        and truncated.shape == (24,)
+        and truncated.any()
+        and not truncated.all()
+    )
     gated = mm.LearnedMethod("t+gate", "unet1d", trust=True, scene_gate=True)
     model = mm.build_model(gated, 5, 16, 1, smoothing=3.0)
     assert model.scene_gate is not None and not bool(model.scene_gate.fitted)
@@ -300,12 +305,15 @@ def test_the_spread_calibrator_is_fitted_last_on_severity_1_maps_and_changes_the
     assert not np.array_equal(spread_view, spread_plain)
     # fitted in the spread stage, after the head's spread, for the methods with a spread row only
     fitted = []
-    monkeypatch.setattr(mm, "fit_calibrator", lambda model, method, *a, **k: fitted.append(method.name))
+    monkeypatch.setattr(
+        mm, "fit_calibrator", lambda model, method, patches, *a, **k: fitted.append((method.name, patches))
+    )
     cfg = dataclasses.replace(BenchConfig.quick(), spread_steps=0)
-    map_bench._spread_stage(None, method, None, None, None, cfg, None)
+    map_bench._spread_stage(None, method, "train", None, None, cfg, None)
+    map_bench._spread_stage(None, method, "train", None, None, cfg, None, "train + WOMD")
     twin = dataclasses.replace(method, name="t:regression", regression=True)
-    map_bench._spread_stage(None, twin, None, None, None, cfg, None)
-    assert fitted == ["t+gate+ends"]
+    map_bench._spread_stage(None, twin, "train", None, None, cfg, None)
+    assert fitted == [("t+gate+ends", "train"), ("t+gate+ends", "train + WOMD")]
     assert [m.spread_calibrator for m in BenchConfig.quality().methods] == [True]
 
 
@@ -354,3 +362,47 @@ def test_a_map_is_labelled_mended_where_moving_its_ends_lowers_its_error():
     assert not mm.stage_gain_labels(Oracle(), sets, margin=1e3).any()
     with pytest.raises(ValueError, match="ends=True"):
         mm.stage_gain_labels(Still(), mm.fit_sets(patches, num_draws=1, seed=0))
+
+
+def _womd_writers():
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "data_fixtures", Path(__file__).parents[1] / "data" / "conftest.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_quality_run_fits_its_post_training_stages_on_the_womd_training_scenes_too(tmp_path):
+    from mapdiffusion.bench.map_data import build_patch_set
+    from mapdiffusion.data import discover_scenes, womd_split
+
+    writers = _womd_writers()
+    root = tmp_path / "data"
+    writers.write_womd(root / "womd" / "tfrecord-00000-of-00001_feedc0ffee123456.json.gz")  # a train scene
+    writers.write_womd(root / "womd" / "tfrecord-00002-of-00001_feedc0ffee123456.json.gz")  # a test scene
+    refs = discover_scenes(root)
+    assert [womd_split(r.name).value for r in refs] == ["train", "test"]
+    train = build_patch_set(refs[1:], tmp_path / "cache", max_patches_per_scene=3, seed=0)  # stands in
+    quality = BenchConfig.quality()
+    assert quality.womd_fit_patches_per_scene > 0 == BenchConfig().womd_fit_patches_per_scene
+    cfg = dataclasses.replace(quality, womd_fit_patches_per_scene=2)
+    gate = map_bench._fit_patches(refs, train, tmp_path / "cache", cfg)
+    womd = build_patch_set(refs[:1], tmp_path / "cache", max_patches_per_scene=2, seed=cfg.seed)
+    assert len(womd) == 2 and len(gate) == len(train) + 2
+    n = train.gt.shape[1]
+    np.testing.assert_array_equal(gate.gt[: len(train), :n], train.gt)
+    np.testing.assert_array_equal(
+        gate.gt[len(train) :, : womd.gt.shape[1]], womd.gt
+    )  # the test scene stays out
+    # without the setting, with WOMD in training already, with no gate, or with no WOMD scene: train alone
+    for other, scenes in (
+        (BenchConfig(), refs),
+        (dataclasses.replace(cfg, womd_train=True), refs),
+        (dataclasses.replace(cfg, methods=METHODS), refs),
+        (cfg, []),
+    ):
+        assert map_bench._fit_patches(scenes, train, tmp_path / "cache", other) is train
