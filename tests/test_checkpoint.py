@@ -79,7 +79,8 @@ def test_a_checkpoint_whose_layers_changed_shape_is_refused_by_name(tmp_path):
     meta = read_metadata(path)
     state = load_file(str(path))
     key = "scene_gate.members.0.0.weight"
-    state[key] = state[key][:, :11].contiguous()  # a gate that read 11 features, as before the directional ones
+    # a gate that read 11 features, as before the directional ones
+    state[key] = state[key][:, :11].contiguous()
     meta.update(library_version="0.0.9", config=json.dumps(meta["config"]), extra=json.dumps(meta["extra"]))
     save_file(state, str(path), metadata={k: str(v) for k, v in meta.items()})
     with pytest.raises(
