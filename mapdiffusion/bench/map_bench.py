@@ -293,11 +293,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         max_patches_per_scene=cfg.max_train_patches_per_scene,
         seed=cfg.seed,
     )
-    womd = (
-        [r for r in split_scenes(refs, "train", strict=False) if r.kind == SourceKind.WOMD]
-        if cfg.womd_train
-        else []
-    )
+    womd = _womd_training_scenes(refs) if cfg.womd_train else []
     if womd:
         log.info("WOMD training scenes (%d):", len(womd))
         womd_patches = build_patch_set(
@@ -418,6 +414,10 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
     return result
 
 
+def _womd_training_scenes(refs) -> list:
+    return [r for r in split_scenes(refs, "train", strict=False) if r.kind == SourceKind.WOMD]
+
+
 def _fit_patches(refs, train: PatchSet, cache: Path, cfg: BenchConfig) -> PatchSet:
     """What the stages fitted after training (the scene gate, the end stage, the spread
     calibrator) see: the training patches, and with ``cfg.womd_fit_patches_per_scene`` (unless the
@@ -430,7 +430,7 @@ def _fit_patches(refs, train: PatchSet, cache: Path, cfg: BenchConfig) -> PatchS
     named places; ``docs/benchmarks.md``, session 31)."""
     if not cfg.womd_fit_patches_per_scene or cfg.womd_train or not any(m.scene_gate for m in cfg.methods):
         return train
-    womd = [r for r in split_scenes(refs, "train", strict=False) if r.kind == SourceKind.WOMD]
+    womd = _womd_training_scenes(refs)
     if not womd:
         log.info(
             "no WOMD training scenes: the stages after training are fitted on the training patches alone"
