@@ -384,8 +384,8 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
     mm.train_model(
         model, ablation, train, online, joint, cfg.ablation_steps, cfg.batch_size, cfg.lr, cfg.seed, progress
     )
-    if ablation.trust and ablation.scene_gate:
-        mm.fit_gate(model, gate_set, cfg.seed)
+    if ablation.trust and ablation.scene_gate:  # ``best`` has the same gate, fitted on gate_set
+        _copy_fitted_gate(models[best], model)
     _spread_stage(model, ablation, train, online, joint, cfg, progress, fit_patches)
     models[ablation] = model
     for method in [m for m in models if m.scene_gate and not m.regression]:  # the same model, views
@@ -412,6 +412,17 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
     }
     (out / "results.json").write_text(json.dumps(result, indent=1, default=float))
     return result
+
+
+def _copy_fitted_gate(donor, model) -> None:
+    """Give ``model`` the scene gate and end stage :func:`~mapdiffusion.bench.map_methods.fit_gate` fitted for ``donor``.
+
+    Fitting them again would give the same weights: ``fit_gate`` reads neither denoiser and draws
+    every weight afresh from its seed. The copy saves the regression twin that refit (120-300 s).
+    """
+    model.scene_gate.load_state_dict(donor.scene_gate.state_dict())
+    if model.end_stage is not None:
+        model.end_stage.load_state_dict(donor.end_stage.state_dict())
 
 
 def _womd_training_scenes(refs) -> list:

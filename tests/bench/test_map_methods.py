@@ -1,5 +1,6 @@
 import copy
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -273,6 +274,34 @@ def test_the_end_stage_is_fitted_on_the_gate_s_maps_and_the_quality_run_scores_i
     assert no_gate.name == "t" and not no_gate.scene_gate and not no_gate.end_stage
     model.scene_gate.threshold = 1e-9  # open on every map: the stage moves ends
     assert not np.array_equal(mm.refine_set(model, method, *args), mm.refine_set(model, no_ends, *args))
+
+
+def test_the_regression_twin_takes_the_gate_and_end_stage_fitted_for_its_diffusion_model(monkeypatch):
+    """What bench-map's copy stands for: the twin fitting its own gives the same model, bit for bit."""
+    from mapdiffusion import end_stage, scene_gate
+
+    for module, fit in ((end_stage, end_stage.fit_end_stage), (scene_gate, scene_gate.fit_scene_gate)):
+        monkeypatch.setattr(module, fit.__name__, functools.partial(fit, steps=100))  # short fits
+    patches = _patches_with_agents()
+    sets = mm.fit_sets(patches, num_draws=2, seed=0, ends=True)
+    method = mm.LearnedMethod("t+gate+ends", "unet1d", trust=True, scene_gate=True, end_stage=True)
+    twin = dataclasses.replace(method, name="t+gate+ends:regression", regression=True)
+    torch.manual_seed(0)
+    donor = mm.build_model(method, 5, 16, 1, smoothing=3.0)
+    mm.fit_gate(donor, sets, seed=3)
+    torch.manual_seed(1)  # other starting weights everywhere
+    refit = mm.build_model(twin, 5, 16, 1, smoothing=3.0)
+    copied = copy.deepcopy(refit)
+    mm.fit_gate(refit, sets, seed=3)
+    map_bench._copy_fitted_gate(donor, copied)
+    assert bool(copied.scene_gate.fitted) and bool(copied.end_stage.fitted)
+    refitted, taken = refit.state_dict(), copied.state_dict()
+    assert refitted.keys() == taken.keys()
+    for name in refitted:
+        assert torch.equal(taken[name], refitted[name]), name
+    online = patches.gt + 0.3
+    args = (patches, online, patches.mask, patches.classes, "deterministic", 1)
+    np.testing.assert_array_equal(mm.refine_set(copied, twin, *args), mm.refine_set(refit, twin, *args))
 
 
 def test_the_spread_calibrator_is_fitted_last_on_severity_1_maps_and_changes_the_spread_alone(monkeypatch):
