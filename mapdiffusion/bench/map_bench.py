@@ -85,9 +85,9 @@ class BenchConfig:
     ``benchmarks/map_place_validation.py``), with a trust head, a scene gate and an end stage (scored
     with the stage off, and the gate, too), the gate, the stage and the calibrator fitted on 8
     patches of each WOMD training scene too, and its regression twin; over its 30-minute target
-    (3053 s when last timed, on a slow day, its trainings 2127 s of it, before the WOMD patches:
-    their first build takes 321 s, cached after, and fitting the gate, stage and calibrator on them
-    about 830 s more on a slow day).
+    (6570 s when last timed, session 32, on a day that trained 2.0x slower than session 24: its two
+    trainings 3518 s of it, the stages after training 657 s; the WOMD patches' first build, 321 s,
+    was cached).
     """
 
     train_steps: int = 600

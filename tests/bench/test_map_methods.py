@@ -289,6 +289,8 @@ def test_the_regression_twin_takes_the_gate_and_end_stage_fitted_for_its_diffusi
     torch.manual_seed(0)
     donor = mm.build_model(method, 5, 16, 1, smoothing=3.0)
     mm.fit_gate(donor, sets, seed=3)
+    online, joint = patches.gt + 0.3, patches.mask  # bench-map copies after the donor's spread stage
+    mm.fit_spread(donor, method, patches, online, joint, steps=3, batch_size=2)
     torch.manual_seed(1)  # other starting weights everywhere
     refit = mm.build_model(twin, 5, 16, 1, smoothing=3.0)
     copied = copy.deepcopy(refit)
@@ -299,7 +301,6 @@ def test_the_regression_twin_takes_the_gate_and_end_stage_fitted_for_its_diffusi
     assert refitted.keys() == taken.keys()
     for name in refitted:
         assert torch.equal(taken[name], refitted[name]), name
-    online = patches.gt + 0.3
     args = (patches, online, patches.mask, patches.classes, "deterministic", 1)
     np.testing.assert_array_equal(mm.refine_set(copied, twin, *args), mm.refine_set(refit, twin, *args))
 
