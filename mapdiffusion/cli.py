@@ -100,7 +100,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--test-data", default=None, help="another root of the same layout, scored as split 'extra'"
     )
-    p.add_argument("--out", required=True, help="output folder (results.json, refined.png, patch cache)")
+    p.add_argument(
+        "--out",
+        required=True,
+        help="output folder (results.json, refined.png, models/ with each trained refiner, patch cache)",
+    )
     p.add_argument("--quick", action="store_true", help="a small budget (about 3 minutes)")
     p.add_argument(
         "--quality",

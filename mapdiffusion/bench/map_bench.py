@@ -388,6 +388,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         _copy_fitted_gate(models[best], model)
     _spread_stage(model, ablation, train, online, joint, cfg, progress, fit_patches)
     models[ablation] = model
+    saved = _save_models(models, out / "models", {"bench_config": asdict(cfg), "t_trunc": t_trunc})
     for method in [m for m in models if m.scene_gate and not m.regression]:  # the same model, views
         if method.end_stage:
             models[_without_ends(method)] = models[method]
@@ -407,11 +408,31 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         "best_method": best.name,
         "validation_l2_m": {m.name: v for m, v in val_l2.items()},
         "num_patches": {"train": len(train), "post_training_fits": len(fit_patches), "test": len(test)},
+        "models": saved,
         "seconds": time.perf_counter() - started,
         "rows": rows,
     }
     (out / "results.json").write_text(json.dumps(result, indent=1, default=float))
     return result
+
+
+def _save_models(models: dict, folder: Path, extra: dict) -> dict[str, str]:
+    """Write each trained refiner of ``models`` (with its fitted gate, end stage and calibrator) to
+    ``folder/<method>.safetensors`` (``:`` read as ``_``), ``extra`` and the method's flags in its
+    metadata; :func:`~mapdiffusion.checkpoint.load_checkpoint` rebuilds it bit for bit, so a later
+    run can score a fit after training without training again. Returns method name → file name.
+
+    Trained on ``--data``'s scenes, the weights carry that data's licence: keep them beside it.
+    """
+    from mapdiffusion.checkpoint import save_checkpoint
+
+    folder.mkdir(parents=True, exist_ok=True)
+    saved = {}
+    for method, model in models.items():
+        name = method.name.replace(":", "_") + ".safetensors"
+        save_checkpoint(model, folder / name, extra={**extra, "method": asdict(method)})
+        saved[method.name] = name
+    return saved
 
 
 def _copy_fitted_gate(donor, model) -> None:
@@ -493,4 +514,7 @@ def main(args) -> None:
             f"[{r['split']}] {r['method']}: Spearman(spread, error) = {r['spearman']:.3f}, "
             f"coverage 1σ {r['coverage_1sigma']:.3f}, 2σ {r['coverage_2sigma']:.3f}"
         )
-    print(f"wrote {Path(args.out) / 'results.json'} and {Path(args.out) / 'refined.png'}")
+    out = Path(args.out)
+    print(
+        f"wrote {out / 'results.json'}, {out / 'refined.png'} and {len(result['models'])} refiners in {out / 'models'}"
+    )

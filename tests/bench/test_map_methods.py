@@ -305,6 +305,34 @@ def test_the_regression_twin_takes_the_gate_and_end_stage_fitted_for_its_diffusi
     np.testing.assert_array_equal(mm.refine_set(copied, twin, *args), mm.refine_set(refit, twin, *args))
 
 
+def test_bench_map_keeps_each_trained_refiner_and_it_loads_back_to_the_same_refinement(tmp_path, monkeypatch):
+    from mapdiffusion import end_stage, scene_gate
+    from mapdiffusion.checkpoint import load_checkpoint, read_metadata
+
+    for module, fit in ((end_stage, end_stage.fit_end_stage), (scene_gate, scene_gate.fit_scene_gate)):
+        monkeypatch.setattr(module, fit.__name__, functools.partial(fit, steps=100))  # short fits
+    patches = _patches_with_agents()
+    method = mm.LearnedMethod("t+gate+ends", "unet1d", trust=True, scene_gate=True, end_stage=True)
+    twin = dataclasses.replace(method, name="t+gate+ends:regression", regression=True)
+    models = {m: mm.build_model(m, 5, 16, 1, smoothing=3.0) for m in (method, twin)}
+    mm.fit_gate(models[method], mm.fit_sets(patches, num_draws=2, seed=0, ends=True))
+    cfg = dataclasses.asdict(BenchConfig.quality())
+    saved = map_bench._save_models(models, tmp_path / "models", {"bench_config": cfg, "t_trunc": 5})
+    assert saved == {
+        "t+gate+ends": "t+gate+ends.safetensors",
+        twin.name: "t+gate+ends_regression.safetensors",
+    }
+    args = (patches, patches.gt + 0.3, patches.mask, patches.classes, "deterministic", 1)
+    for m, model in models.items():
+        path = tmp_path / "models" / saved[m.name]
+        loaded = load_checkpoint(path)
+        assert bool(loaded.scene_gate.fitted) == bool(model.scene_gate.fitted)
+        np.testing.assert_array_equal(mm.refine_set(loaded, m, *args), mm.refine_set(model, m, *args))
+        extra = read_metadata(path)["extra"]
+        assert extra["method"] == dataclasses.asdict(m) and extra["t_trunc"] == 5
+        assert extra["bench_config"]["train_steps"] == cfg["train_steps"]
+
+
 def test_the_spread_calibrator_is_fitted_last_on_severity_1_maps_and_changes_the_spread_alone(monkeypatch):
     from mapdiffusion.spread_calibration import NUM_FEATURES
 
