@@ -144,10 +144,14 @@ class BenchConfig:
 
 
 def _without_gate(method: mm.LearnedMethod) -> mm.LearnedMethod:
-    """The same model with its gate off, and so its end stage (which acts where the gate opens)."""
-    name = method.name.removesuffix("+ends")
+    """The same model with its gate off, and so its end stage (which acts where the gate opens);
+    the regression twin's keeps its ``:regression`` suffix."""
+    twin = ":regression" if method.name.endswith(":regression") else ""
+    name = method.name.removesuffix(twin).removesuffix("+ends")
     name = name.removesuffix("+gate") if name.endswith("+gate") else f"{name}:no-gate"
-    return replace(method, name=name, scene_gate=False, end_stage=False, spread_calibrator=False, view=True)
+    return replace(
+        method, name=name + twin, scene_gate=False, end_stage=False, spread_calibrator=False, view=True
+    )
 
 
 def _without_ends(method: mm.LearnedMethod) -> mm.LearnedMethod:
@@ -389,9 +393,11 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
     _spread_stage(model, ablation, train, online, joint, cfg, progress, fit_patches)
     models[ablation] = model
     saved = _save_models(models, out / "models", {"bench_config": asdict(cfg), "t_trunc": t_trunc})
-    for method in [m for m in models if m.scene_gate and not m.regression]:  # the same model, views
-        if method.end_stage:
+    for method in [m for m in models if m.scene_gate]:  # the same model, views
+        if method.end_stage and not method.regression:
             models[_without_ends(method)] = models[method]
+        # the twin too: with the gate and the stage off, its denoiser's output is what each
+        # element the head trusts returns, so diffusion and regression training meet there
         models[_without_gate(method)] = models[method]
 
     rows = evaluate("test", test, models, baselines, t_trunc, cfg, seed=10_000)

@@ -272,6 +272,11 @@ def test_the_end_stage_is_fitted_on_the_gate_s_maps_and_the_quality_run_scores_i
     assert no_ends.name == "t+gate" and no_ends.scene_gate and not no_ends.end_stage and no_ends.view
     no_gate = map_bench._without_gate(method)
     assert no_gate.name == "t" and not no_gate.scene_gate and not no_gate.end_stage
+    twin_view = map_bench._without_gate(
+        dataclasses.replace(method, name="t+gate+ends:regression", regression=True)
+    )
+    assert twin_view.name == "t:regression" and twin_view.regression and not twin_view.scene_gate
+    assert not twin_view.end_stage and twin_view.view and not map_bench._scores_spread(twin_view)
     model.scene_gate.threshold = 1e-9  # open on every map: the stage moves ends
     assert not np.array_equal(mm.refine_set(model, method, *args), mm.refine_set(model, no_ends, *args))
 
