@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from einops import rearrange, repeat
 
+from mapdiffusion.data.cache import file_digest
 from mapdiffusion.data.discover import SceneRef
 from mapdiffusion.data.prediction import PredictionConfig, PredictionSamples, prediction_samples
 from mapdiffusion.data.schema import ElementClass
@@ -81,13 +82,9 @@ def mirrored(pset: PredictionSet) -> PredictionSet:
 
 
 def _cache_key(refs: list[SceneRef], config: PredictionConfig, seed: int) -> str:
-    files = [
-        [str(Path(p).resolve()), Path(p).stat().st_mtime_ns, Path(p).stat().st_size]
-        for r in refs
-        for p in r.files
-    ]
+    files = [file_digest(Path(p)) for r in refs for p in r.files]  # bytes: a copy keeps its entry
     payload = {
-        "version": 1,
+        "version": 2,
         "refs": [r.name for r in refs],
         "files": files,
         "config": repr(config),

@@ -1,10 +1,13 @@
 """An on-disk cache of sampled patches, so repeated runs do not re-read the raw files.
 
 Entries are ``.npz`` files (no pickle) under a cache folder, keyed by a SHA-256 of the scene
-name, every source file's resolved path, modification time and size, the
+name, the SHA-256 of every source file's bytes, the
 :class:`~mapdiffusion.data.patches.PatchConfig`, the
-:class:`~mapdiffusion.data.sampling.PoseSampler` and :data:`CACHE_VERSION`. Touching or replacing
-a source file, or changing a setting, gives a new key; stale entries are simply never read.
+:class:`~mapdiffusion.data.sampling.PoseSampler` and :data:`CACHE_VERSION`. Changing a source
+file's bytes or a setting gives a new key, and stale entries are simply never read. A copy of the
+data elsewhere, or a re-mount that only touches the files' times, keeps its entries. Each file is
+hashed once per process for each (path, modification time, size), so tables shared by many scenes
+cost one read.
 An entry that is not what :func:`save_patches` writes raises
 :class:`~mapdiffusion.data.errors.DataFormatError` naming the file and the array.
 """
@@ -61,16 +64,30 @@ _UNREADABLE = (
 one whose flags claim encryption (``RuntimeError``), a bad ``.npy`` header, pickled objects)."""
 
 
+_DIGESTS: dict[tuple[str, int, int], str] = {}
+"""File digests already taken in this process, by (resolved path, modification time, size)."""
+
+
+def file_digest(path: Path) -> str:
+    """The hex SHA-256 of ``path``'s bytes (raises FileNotFoundError if it is missing)."""
+    stat = path.stat()
+    seen = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+    if seen not in _DIGESTS:
+        digest = hashlib.sha256()
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+        _DIGESTS[seen] = digest.hexdigest()
+    return _DIGESTS[seen]
+
+
 def cache_key(ref: SceneRef, config: PatchConfig, sampler: PoseSampler) -> str:
     """The hex SHA-256 that names the cache entry of ``ref`` under these settings.
 
     Raises:
         FileNotFoundError: a source file of ``ref`` is missing.
     """
-    files = []
-    for path in ref.files:
-        stat = Path(path).stat()
-        files.append([str(Path(path).resolve()), stat.st_mtime_ns, stat.st_size])
+    files = [file_digest(Path(path)) for path in ref.files]
     payload = {
         "version": CACHE_VERSION,
         "scene": ref.name,

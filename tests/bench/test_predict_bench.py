@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 
 import numpy as np
 import pytest
@@ -385,6 +386,19 @@ def test_samples_and_online_maps_are_cached_and_reread_exactly(tmp_path, monkeyp
     assert (first.online != toy.gt).any()  # a simulated map, not the ground truth
     with pytest.raises(AssertionError, match="rebuilt"):  # another seed is another online map
         pd.build_prediction_set(refs, PredictionConfig(), tmp_path / "cache", seed=4)
+    # the same bytes elsewhere (a copy, a re-mount) are read from the cache; other bytes are not
+    (tmp_path / "moved").mkdir()
+    moved = tmp_path / "moved" / "scene.pkl"
+    moved.write_bytes(b"x")
+    refs = [SceneRef("nuscenes:toy", SourceKind.NUSCENES, moved, (moved,))]
+    np.testing.assert_array_equal(
+        pd.build_prediction_set(refs, PredictionConfig(), tmp_path / "cache", seed=3).online, first.online
+    )
+    moved.write_bytes(b"y")
+    stat = moved.stat()  # a new time too: a file's digest is kept per (path, time, size) in a process
+    os.utime(moved, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000_000))
+    with pytest.raises(AssertionError, match="rebuilt"):
+        pd.build_prediction_set(refs, PredictionConfig(), tmp_path / "cache", seed=3)
 
 
 def test_a_variant_name_parses_back_to_the_variant():

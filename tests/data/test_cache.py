@@ -1,7 +1,8 @@
-"""The on-disk patch cache: round trip, hits skip the readers, keys follow files and settings."""
+"""The on-disk patch cache: round trip, hits skip the readers, keys follow file bytes and settings."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import numpy as np
@@ -50,12 +51,24 @@ def test_second_call_is_served_from_disk(tmp_path, ref, monkeypatch):
     assert [p.points.tobytes() for p in first] == [p.points.tobytes() for p in second]
 
 
-def test_key_changes_with_files_and_settings(ref):
+def test_key_follows_the_files_bytes_and_the_settings(tmp_path, ref):
     config, sampler = PatchConfig(), PoseSampler()
     key = cache.cache_key(ref, config, sampler)
     assert key == cache.cache_key(ref, PatchConfig(), PoseSampler())
     assert key != cache.cache_key(ref, PatchConfig(num_points=10), sampler)
     assert key != cache.cache_key(ref, config, PoseSampler(stride=3))
-    stat = ref.files[0].stat()
-    os.utime(ref.files[0], ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000_000))
-    assert key != cache.cache_key(ref, config, sampler)
+    # a copy elsewhere, with other times, keeps the key; a changed byte gives a new one
+    copies = []
+    for i, path in enumerate(ref.files):
+        copy = tmp_path / str(i) / path.name
+        copy.parent.mkdir()
+        copy.write_bytes(path.read_bytes())
+        stat = copy.stat()
+        os.utime(copy, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000_000))
+        copies.append(copy)
+    moved = dataclasses.replace(ref, path=tmp_path, files=tuple(copies))
+    assert cache.cache_key(moved, config, sampler) == key
+    with open(copies[0], "ab") as f:
+        f.write(b" ")
+    assert cache.cache_key(moved, config, sampler) != key
+    assert cache.cache_key(ref, config, sampler) == key
