@@ -337,6 +337,8 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
     smoothing = mm.choose_smoothing(tune.online[:, :n], tune_set.gt, tune.joint)
     log.info("trust heads' smoothing λ tuned on train: %g", smoothing)
     models, progress, gate_set = {}, _progress(), None
+    keep = {"bench_config": asdict(cfg), "t_trunc": t_trunc}  # each refiner is kept once fitted
+    saved = {}
     for method in cfg.methods:
         model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth, smoothing)
         mm.train_model(
@@ -358,6 +360,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
             mm.fit_gate(model, gate_set, cfg.seed)
         _spread_stage(model, method, train, online, joint, cfg, progress, fit_patches)
         models[method] = model
+        saved |= _save_models({method: model}, out / "models", keep)
     # the ablation: the best core on a validation draw of the *training* patches, as a plain regressor
     val = simulate(
         train.subset(np.arange(min(128, len(train)))), 1.0, seed=cfg.seed + 13, false_positive_rate=0.0
@@ -392,7 +395,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         _copy_fitted_gate(models[best], model)
     _spread_stage(model, ablation, train, online, joint, cfg, progress, fit_patches)
     models[ablation] = model
-    saved = _save_models(models, out / "models", {"bench_config": asdict(cfg), "t_trunc": t_trunc})
+    saved |= _save_models({ablation: model}, out / "models", keep)
     for method in [m for m in models if m.scene_gate]:  # the same model, views
         if method.end_stage and not method.regression:
             models[_without_ends(method)] = models[method]
