@@ -6,8 +6,8 @@ name, the SHA-256 of every source file's bytes, the
 :class:`~mapdiffusion.data.sampling.PoseSampler` and :data:`CACHE_VERSION`. Changing a source
 file's bytes or a setting gives a new key, and stale entries are simply never read. A copy of the
 data elsewhere, or a re-mount that only touches the files' times, keeps its entries. Each file is
-hashed once per process for each (path, modification time, size), so tables shared by many scenes
-cost one read.
+hashed once per process while its path, inode, size and times stay the same, so tables shared by
+many scenes cost one read.
 An entry that is not what :func:`save_patches` writes raises
 :class:`~mapdiffusion.data.errors.DataFormatError` naming the file and the array.
 """
@@ -64,14 +64,15 @@ _UNREADABLE = (
 one whose flags claim encryption (``RuntimeError``), a bad ``.npy`` header, pickled objects)."""
 
 
-_DIGESTS: dict[tuple[str, int, int], str] = {}
-"""File digests already taken in this process, by (resolved path, modification time, size)."""
+_DIGESTS: dict[tuple, str] = {}
+"""File digests already taken in this process, by resolved path, inode, size, modification and
+change times (``cp -p`` can restore the first; any write or rename sets the last)."""
 
 
 def file_digest(path: Path) -> str:
     """The hex SHA-256 of ``path``'s bytes (raises FileNotFoundError if it is missing)."""
     stat = path.stat()
-    seen = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+    seen = (str(path.resolve()), stat.st_ino, stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns)
     if seen not in _DIGESTS:
         digest = hashlib.sha256()
         with open(path, "rb") as f:

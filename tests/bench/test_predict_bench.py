@@ -395,7 +395,7 @@ def test_samples_and_online_maps_are_cached_and_reread_exactly(tmp_path, monkeyp
         pd.build_prediction_set(refs, PredictionConfig(), tmp_path / "cache", seed=3).online, first.online
     )
     moved.write_bytes(b"y")
-    stat = moved.stat()  # a new time too: a file's digest is kept per (path, time, size) in a process
+    stat = moved.stat()  # a new time too: a process keeps a digest while size and times stay
     os.utime(moved, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000_000))
     with pytest.raises(AssertionError, match="rebuilt"):
         pd.build_prediction_set(refs, PredictionConfig(), tmp_path / "cache", seed=3)
