@@ -66,7 +66,7 @@ one whose flags claim encryption (``RuntimeError``), a bad ``.npy`` header, pick
 
 _DIGESTS: dict[tuple, str] = {}
 """File digests already taken in this process, by resolved path, inode, size, modification and
-change times (``cp -p`` can restore the first; any write or rename sets the last)."""
+change times (``cp -p`` can restore a modification time; any write or rename sets the change time)."""
 
 
 def file_digest(path: Path) -> str:
