@@ -109,12 +109,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--quality",
         action="store_true",
-        help="one neighbour-layer refiner trained 6x longer, and its regression twin (about 25 minutes)",
+        help="one neighbour-layer refiner trained 6x longer, and its regression twin (over an hour on 2 cores)",
     )
     p.add_argument(
         "--womd",
         action="store_true",
         help="train on the WOMD training scenes too (20 patches each); the test split is unchanged",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="load each refiner OUT/models keeps from a run of the same settings and training data "
+        "instead of training it again",
     )
     p.set_defaults(func=_bench_map)
     p = sub.add_parser(

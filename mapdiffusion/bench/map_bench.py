@@ -18,6 +18,8 @@ Protocol (every number a model is judged on comes from places it never trained o
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import json
 import logging
 import time
@@ -283,7 +285,11 @@ def evaluate(
     return rows
 
 
-def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig | None = None) -> dict:
+def run(
+    data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig | None = None, resume: bool = False
+) -> dict:
+    """The benchmark; with ``resume``, each refiner ``out/models`` holds from a run of the same
+    config, ``t_trunc`` and training data is loaded instead of trained (:func:`_resumed`)."""
     cfg = cfg or BenchConfig()
     out.mkdir(parents=True, exist_ok=True)
     cache = out / "cache"
@@ -337,30 +343,41 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
     smoothing = mm.choose_smoothing(tune.online[:, :n], tune_set.gt, tune.joint)
     log.info("trust heads' smoothing λ tuned on train: %g", smoothing)
     models, progress, gate_set = {}, _progress(), None
-    keep = {"bench_config": asdict(cfg), "t_trunc": t_trunc}  # each refiner is kept once fitted
-    saved = {}
+    keep = {  # each refiner is kept once fitted; --resume reloads it where all of these match
+        "bench_config": asdict(cfg),
+        "t_trunc": t_trunc,
+        "training_digest": _training_digest(train, online, joint, fit_patches),
+    }
+    saved, resumed = {}, []
     for method in cfg.methods:
-        model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth, smoothing)
-        mm.train_model(
-            model,
-            method,
-            train,
-            online,
-            joint,
-            cfg.train_steps,
-            cfg.batch_size,
-            cfg.lr,
-            cfg.seed,
-            progress,
-            deterministic_fraction=cfg.deterministic_fraction,
-        )
-        if method.trust and method.scene_gate:  # before the spread stage: it learns the returned map's error
-            ends = any(m.end_stage for m in cfg.methods)
-            gate_set = gate_set or mm.fit_sets(fit_patches, seed=cfg.seed, ends=ends)
-            mm.fit_gate(model, gate_set, cfg.seed)
-        _spread_stage(model, method, train, online, joint, cfg, progress, fit_patches)
+        model = _resumed(out / "models", method, keep) if resume else None
+        if model is None:
+            model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth, smoothing)
+            mm.train_model(
+                model,
+                method,
+                train,
+                online,
+                joint,
+                cfg.train_steps,
+                cfg.batch_size,
+                cfg.lr,
+                cfg.seed,
+                progress,
+                deterministic_fraction=cfg.deterministic_fraction,
+            )
+            if (
+                method.trust and method.scene_gate
+            ):  # before the spread stage: it learns the returned map's error
+                ends = any(m.end_stage for m in cfg.methods)
+                gate_set = gate_set or mm.fit_sets(fit_patches, seed=cfg.seed, ends=ends)
+                mm.fit_gate(model, gate_set, cfg.seed)
+            _spread_stage(model, method, train, online, joint, cfg, progress, fit_patches)
+            saved |= _save_models({method: model}, out / "models", keep)
+        else:
+            resumed.append(method.name)
+            saved[method.name] = _file_name(method)
         models[method] = model
-        saved |= _save_models({method: model}, out / "models", keep)
     # the ablation: the best core on a validation draw of the *training* patches, as a plain regressor
     val = simulate(
         train.subset(np.arange(min(128, len(train)))), 1.0, seed=cfg.seed + 13, false_positive_rate=0.0
@@ -387,15 +404,29 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         best.name,
     )
     ablation = replace(best, name=f"{best.name}:regression", regression=True)
-    model = mm.build_model(ablation, t_trunc, cfg.hidden_dim, cfg.depth, smoothing)
-    mm.train_model(
-        model, ablation, train, online, joint, cfg.ablation_steps, cfg.batch_size, cfg.lr, cfg.seed, progress
-    )
-    if ablation.trust and ablation.scene_gate:  # ``best`` has the same gate, fitted on gate_set
-        _copy_fitted_gate(models[best], model)
-    _spread_stage(model, ablation, train, online, joint, cfg, progress, fit_patches)
+    model = _resumed(out / "models", ablation, keep) if resume else None
+    if model is None:
+        model = mm.build_model(ablation, t_trunc, cfg.hidden_dim, cfg.depth, smoothing)
+        mm.train_model(
+            model,
+            ablation,
+            train,
+            online,
+            joint,
+            cfg.ablation_steps,
+            cfg.batch_size,
+            cfg.lr,
+            cfg.seed,
+            progress,
+        )
+        if ablation.trust and ablation.scene_gate:  # ``best`` has the same gate, fitted on gate_set
+            _copy_fitted_gate(models[best], model)
+        _spread_stage(model, ablation, train, online, joint, cfg, progress, fit_patches)
+        saved |= _save_models({ablation: model}, out / "models", keep)
+    else:
+        resumed.append(ablation.name)
+        saved[ablation.name] = _file_name(ablation)
     models[ablation] = model
-    saved |= _save_models({ablation: model}, out / "models", keep)
     for method in [m for m in models if m.scene_gate]:  # the same model, views
         if method.end_stage and not method.regression:
             models[_without_ends(method)] = models[method]
@@ -418,6 +449,7 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
         "validation_l2_m": {m.name: v for m, v in val_l2.items()},
         "num_patches": {"train": len(train), "post_training_fits": len(fit_patches), "test": len(test)},
         "models": saved,
+        "resumed": resumed,  # loaded from models/, not trained: ``seconds`` leaves their training out
         "seconds": time.perf_counter() - started,
         "rows": rows,
     }
@@ -425,11 +457,16 @@ def run(data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig |
     return result
 
 
+def _file_name(method: mm.LearnedMethod) -> str:
+    return method.name.replace(":", "_") + ".safetensors"
+
+
 def _save_models(models: dict, folder: Path, extra: dict) -> dict[str, str]:
     """Write each trained refiner of ``models`` (with its fitted gate, end stage and calibrator) to
-    ``folder/<method>.safetensors`` (``:`` read as ``_``), ``extra`` and the method's flags in its
-    metadata; :func:`~mapdiffusion.checkpoint.load_checkpoint` rebuilds it bit for bit, so a later
-    run can score a fit after training without training again. Returns method name → file name.
+    ``folder/<method>.safetensors`` (``:`` read as ``_``), ``extra``, the method's flags and torch's
+    random state in its metadata; :func:`~mapdiffusion.checkpoint.load_checkpoint` rebuilds it bit
+    for bit, so a later run can score a fit after training without training again, and
+    :func:`_resumed` goes on from it as the run that wrote it did. Returns method name → file name.
 
     Trained on ``--data``'s scenes, the weights carry that data's licence: keep them beside it.
     """
@@ -437,11 +474,51 @@ def _save_models(models: dict, folder: Path, extra: dict) -> dict[str, str]:
 
     folder.mkdir(parents=True, exist_ok=True)
     saved = {}
+    rng = base64.b64encode(torch.get_rng_state().numpy().tobytes()).decode("ascii")
     for method, model in models.items():
-        name = method.name.replace(":", "_") + ".safetensors"
-        save_checkpoint(model, folder / name, extra={**extra, "method": asdict(method)})
-        saved[method.name] = name
+        meta = {**extra, "method": asdict(method), "torch_rng_state": rng}
+        save_checkpoint(model, folder / _file_name(method), extra=meta)
+        saved[method.name] = _file_name(method)
     return saved
+
+
+def _resumed(folder: Path, method: mm.LearnedMethod, keep: dict):
+    """The refiner of ``method`` that ``folder`` keeps (:func:`_save_models`), in eval mode, if its
+    method, bench config, ``t_trunc`` and training digest are this run's (``keep``); else None.
+
+    Loading it restores torch's random state as it was when the refiner was kept, so the refiners
+    trained after it start from the weights an uninterrupted run gives them.
+    """
+    from mapdiffusion.checkpoint import load_checkpoint, read_metadata
+
+    path = folder / _file_name(method)
+    if not path.exists():
+        return None
+    extra = read_metadata(path)["extra"]
+    want = json.loads(json.dumps({**keep, "method": asdict(method)}, default=float))
+    differ = [key for key in want if extra.get(key) != want[key]]
+    if differ:
+        log.warning("not resuming %s: its %s differ from this run's; training it again", path, differ)
+        return None
+    model = load_checkpoint(path).eval()
+    if "torch_rng_state" in extra:
+        state = np.frombuffer(base64.b64decode(extra["torch_rng_state"]), dtype=np.uint8)
+        torch.set_rng_state(torch.from_numpy(state.copy()))
+    else:
+        log.warning("%s keeps no random state: the refiners trained after it start from other weights", path)
+    log.info("resumed %s from %s", method.name, path)
+    return model
+
+
+def _training_digest(train: PatchSet, online: np.ndarray, joint: np.ndarray, fit_patches: PatchSet) -> str:
+    """SHA-256 of what a refiner is trained and fitted on: the training patches, their error draws
+    and the post-training fits' patches."""
+    digest = hashlib.sha256()
+    for array in (train.gt, train.mask, train.classes, train.agents, train.agent_mask, online, joint):
+        digest.update(np.ascontiguousarray(array).tobytes())
+    for array in (fit_patches.gt, fit_patches.mask, fit_patches.classes):
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
 
 
 def _copy_fitted_gate(donor, model) -> None:
@@ -509,7 +586,8 @@ def main(args) -> None:
     cfg = BenchConfig.quick() if args.quick else BenchConfig.quality() if args.quality else BenchConfig()
     if getattr(args, "womd", False):
         cfg = replace(cfg, womd_train=True)
-    result = run(Path(args.data), Path(args.out), Path(args.test_data) if args.test_data else None, cfg)
+    test_data = Path(args.test_data) if args.test_data else None
+    result = run(Path(args.data), Path(args.out), test_data, cfg, resume=getattr(args, "resume", False))
     print(
         f"t_trunc = {result['t_trunc']}, best learned method (validation): {result['best_method']}, "
         f"{result['seconds']:.0f} s"

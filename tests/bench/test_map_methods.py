@@ -338,6 +338,69 @@ def test_bench_map_keeps_each_trained_refiner_and_it_loads_back_to_the_same_refi
         assert extra["bench_config"]["train_steps"] == cfg["train_steps"]
 
 
+def test_a_resumed_run_loads_only_a_refiner_of_its_own_settings_and_goes_on_with_its_random_state(
+    tmp_path, caplog
+):
+    from mapdiffusion.checkpoint import read_metadata, save_checkpoint
+
+    patches = _patches_with_agents()
+    method = mm.LearnedMethod("t+trust", "unet1d", trust=True)
+    model = mm.build_model(method, 5, 16, 1, smoothing=3.0).eval()
+    keep = {"bench_config": dataclasses.asdict(BenchConfig.quality()), "t_trunc": 5, "training_digest": "abc"}
+    torch.manual_seed(7)
+    torch.rand(3)  # the run's state when the refiner is kept, not a fresh seed's
+    map_bench._save_models({method: model}, tmp_path / "models", keep)
+    after_keeping = torch.rand(4)
+    torch.manual_seed(123)
+    loaded = map_bench._resumed(tmp_path / "models", method, keep)
+    torch.testing.assert_close(torch.rand(4), after_keeping, rtol=0, atol=0)
+    assert not loaded.training
+    args = (patches, patches.gt + 0.3, patches.mask, patches.classes, "deterministic", 1)
+    np.testing.assert_array_equal(mm.refine_set(loaded, method, *args), mm.refine_set(model, method, *args))
+    # another run's settings or data, or another method: trained again, the random state untouched
+    twin = dataclasses.replace(method, name="t+trust:regression", regression=True)
+    for other_keep, other_method in (
+        ({**keep, "training_digest": "abd"}, method),
+        ({**keep, "t_trunc": 6}, method),
+        ({**keep, "bench_config": dataclasses.asdict(BenchConfig())}, method),
+        (keep, twin),
+    ):
+        torch.manual_seed(5)
+        fresh = torch.rand(2)
+        torch.manual_seed(5)
+        assert map_bench._resumed(tmp_path / "models", other_method, other_keep) is None
+        torch.testing.assert_close(torch.rand(2), fresh, rtol=0, atol=0)
+    assert "training_digest" in caplog.text and "not resuming" in caplog.text
+    # a refiner kept without a random state (before it was kept) loads, and says so
+    path = tmp_path / "models" / "t+trust.safetensors"
+    extra = read_metadata(path)["extra"]
+    del extra["torch_rng_state"]
+    save_checkpoint(model, path, extra=extra)
+    assert map_bench._resumed(tmp_path / "models", method, keep) is not None
+    assert "keeps no random state" in caplog.text
+
+
+def test_the_training_digest_follows_every_array_a_refiner_is_fitted_on():
+    patches = _patches_with_agents()
+    online, joint = patches.gt + 0.3, np.ones(patches.gt.shape[:3], bool)
+    digest = map_bench._training_digest(patches, online, joint, patches)
+    assert digest == map_bench._training_digest(patches, online.copy(), joint, patches)
+    moved = dataclasses.replace(patches, agents=patches.agents + 1e-3)
+    fewer = patches.subset(np.arange(len(patches) - 1))
+    assert (
+        len(
+            {
+                digest,
+                map_bench._training_digest(moved, online, joint, patches),
+                map_bench._training_digest(patches, online + 1e-3, joint, patches),
+                map_bench._training_digest(patches, online, ~joint, patches),
+                map_bench._training_digest(patches, online, joint, fewer),
+            }
+        )
+        == 5
+    )
+
+
 def test_the_spread_calibrator_is_fitted_last_on_severity_1_maps_and_changes_the_spread_alone(monkeypatch):
     from mapdiffusion.spread_calibration import NUM_FEATURES
 
