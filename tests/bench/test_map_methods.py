@@ -380,6 +380,41 @@ def test_a_resumed_run_loads_only_a_refiner_of_its_own_settings_and_goes_on_with
     assert "keeps no random state" in caplog.text
 
 
+def test_a_run_resumed_from_its_kept_refiners_scores_what_the_uninterrupted_run_scored(tmp_path, monkeypatch):
+    from mapdiffusion.data import split_scenes
+
+    from ..training.test_files_and_pairs import _data_writers
+
+    writers = _data_writers()
+    root = tmp_path / "data"
+    for scene in ("0061", "0757"):  # a training place and a test place of BENCHMARK_SPLIT
+        writers.write_scenarionet(root / "nuscenes_mini" / f"sd_nuscenes_v1.0-mini_scene-{scene}.pkl")
+    monkeypatch.setattr(map_bench, "split_scenes", functools.partial(split_scenes, strict=False))
+    methods = (mm.LearnedMethod("u", "unet1d"), mm.LearnedMethod("u+trust", "unet1d", trust=True))
+    cfg = dataclasses.replace(
+        BenchConfig.quick(),
+        methods=methods,
+        train_steps=4,
+        ablation_steps=4,
+        spread_steps=3,
+        max_train_patches_per_scene=4,
+        max_test_patches_per_scene=2,
+        hidden_dim=16,
+        num_samples=2,
+        tune_patches=4,
+    )
+    out = tmp_path / "out"
+    first = map_bench.run(root, out, cfg=cfg)
+    assert first["resumed"] == [] and len(first["models"]) == 3
+    twin = first["best_method"] + ":regression"
+    (out / "models" / first["models"][twin]).unlink()  # the run stopped before its twin was kept
+    resumed = map_bench.run(root, out, cfg=cfg, resume=True)
+    assert resumed["resumed"] == [m.name for m in methods]  # and the twin trained again
+    assert resumed["rows"] == first["rows"] and resumed["models"] == first["models"]
+    again = map_bench.run(root, out, cfg=dataclasses.replace(cfg, train_steps=5), resume=True)
+    assert again["resumed"] == []  # another budget: nothing kept is its own
+
+
 def test_the_training_digest_follows_every_array_a_refiner_is_fitted_on():
     patches = _patches_with_agents()
     online, joint = patches.gt + 0.3, np.ones(patches.gt.shape[:3], bool)
