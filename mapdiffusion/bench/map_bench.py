@@ -349,35 +349,42 @@ def run(
         "training_digest": _training_digest(train, online, joint, fit_patches),
     }
     saved, resumed = {}, []
-    for method in cfg.methods:
+
+    def kept_or_fitted(method, fit):
         model = _resumed(out / "models", method, keep) if resume else None
-        if model is None:
-            model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth, smoothing)
-            mm.train_model(
-                model,
-                method,
-                train,
-                online,
-                joint,
-                cfg.train_steps,
-                cfg.batch_size,
-                cfg.lr,
-                cfg.seed,
-                progress,
-                deterministic_fraction=cfg.deterministic_fraction,
-            )
-            if (
-                method.trust and method.scene_gate
-            ):  # before the spread stage: it learns the returned map's error
-                ends = any(m.end_stage for m in cfg.methods)
-                gate_set = gate_set or mm.fit_sets(fit_patches, seed=cfg.seed, ends=ends)
-                mm.fit_gate(model, gate_set, cfg.seed)
-            _spread_stage(model, method, train, online, joint, cfg, progress, fit_patches)
-            saved |= _save_models({method: model}, out / "models", keep)
-        else:
+        if model is not None:
             resumed.append(method.name)
             saved[method.name] = _file_name(method)
-        models[method] = model
+            return model
+        model = fit(method)
+        saved.update(_save_models({method: model}, out / "models", keep))
+        return model
+
+    def fit_refiner(method):
+        nonlocal gate_set
+        model = mm.build_model(method, t_trunc, cfg.hidden_dim, cfg.depth, smoothing)
+        mm.train_model(
+            model,
+            method,
+            train,
+            online,
+            joint,
+            cfg.train_steps,
+            cfg.batch_size,
+            cfg.lr,
+            cfg.seed,
+            progress,
+            deterministic_fraction=cfg.deterministic_fraction,
+        )
+        if method.trust and method.scene_gate:  # before the spread stage: it learns the returned map's error
+            ends = any(m.end_stage for m in cfg.methods)
+            gate_set = gate_set or mm.fit_sets(fit_patches, seed=cfg.seed, ends=ends)
+            mm.fit_gate(model, gate_set, cfg.seed)
+        _spread_stage(model, method, train, online, joint, cfg, progress, fit_patches)
+        return model
+
+    for method in cfg.methods:
+        models[method] = kept_or_fitted(method, fit_refiner)
     # the ablation: the best core on a validation draw of the *training* patches, as a plain regressor
     val = simulate(
         train.subset(np.arange(min(128, len(train)))), 1.0, seed=cfg.seed + 13, false_positive_rate=0.0
@@ -404,8 +411,8 @@ def run(
         best.name,
     )
     ablation = replace(best, name=f"{best.name}:regression", regression=True)
-    model = _resumed(out / "models", ablation, keep) if resume else None
-    if model is None:
+
+    def fit_twin(ablation):
         model = mm.build_model(ablation, t_trunc, cfg.hidden_dim, cfg.depth, smoothing)
         mm.train_model(
             model,
@@ -422,11 +429,9 @@ def run(
         if ablation.trust and ablation.scene_gate:  # ``best`` has the same gate, fitted on gate_set
             _copy_fitted_gate(models[best], model)
         _spread_stage(model, ablation, train, online, joint, cfg, progress, fit_patches)
-        saved |= _save_models({ablation: model}, out / "models", keep)
-    else:
-        resumed.append(ablation.name)
-        saved[ablation.name] = _file_name(ablation)
-    models[ablation] = model
+        return model
+
+    models[ablation] = kept_or_fitted(ablation, fit_twin)
     for method in [m for m in models if m.scene_gate]:  # the same model, views
         if method.end_stage and not method.regression:
             models[_without_ends(method)] = models[method]
