@@ -18,8 +18,6 @@ Protocol (every number a model is judged on comes from places it never trained o
 
 from __future__ import annotations
 
-import base64
-import hashlib
 import json
 import logging
 import time
@@ -30,6 +28,7 @@ import numpy as np
 import torch
 
 from mapdiffusion.bench import map_methods as mm
+from mapdiffusion.bench.kept_models import file_name, resumed, save_models, training_digest
 from mapdiffusion.bench.map_data import (
     PatchSet,
     build_patch_set,
@@ -289,7 +288,7 @@ def run(
     data: Path, out: Path, test_data: Path | None = None, cfg: BenchConfig | None = None, resume: bool = False
 ) -> dict:
     """The benchmark; with ``resume``, each refiner ``out/models`` holds from a run of the same
-    config, ``t_trunc`` and training data is loaded instead of trained (:func:`_resumed`)."""
+    config, ``t_trunc`` and training data is loaded instead of trained (:func:`~mapdiffusion.bench.kept_models.resumed`)."""
     cfg = cfg or BenchConfig()
     out.mkdir(parents=True, exist_ok=True)
     cache = out / "cache"
@@ -346,18 +345,18 @@ def run(
     keep = {  # each refiner is kept once fitted; --resume reloads it where all of these match
         "bench_config": asdict(cfg),
         "t_trunc": t_trunc,
-        "training_digest": _training_digest(train, online, joint, fit_patches),
+        "training_digest": training_digest(train, online, joint, fit_patches),
     }
-    saved, resumed = {}, []
+    saved, loaded = {}, []
 
     def kept_or_fitted(method, fit):
-        model = _resumed(out / "models", method, keep) if resume else None
+        model = resumed(out / "models", method, keep) if resume else None
         if model is not None:
-            resumed.append(method.name)
-            saved[method.name] = _file_name(method)
+            loaded.append(method.name)
+            saved[method.name] = file_name(method)
             return model
         model = fit(method)
-        saved.update(_save_models({method: model}, out / "models", keep))
+        saved.update(save_models({method: model}, out / "models", keep))
         return model
 
     def fit_refiner(method):
@@ -454,76 +453,12 @@ def run(
         "validation_l2_m": {m.name: v for m, v in val_l2.items()},
         "num_patches": {"train": len(train), "post_training_fits": len(fit_patches), "test": len(test)},
         "models": saved,
-        "resumed": resumed,  # loaded from models/, not trained: ``seconds`` leaves their training out
+        "resumed": loaded,  # loaded from models/, not trained: ``seconds`` leaves their training out
         "seconds": time.perf_counter() - started,
         "rows": rows,
     }
     (out / "results.json").write_text(json.dumps(result, indent=1, default=float))
     return result
-
-
-def _file_name(method: mm.LearnedMethod) -> str:
-    return method.name.replace(":", "_") + ".safetensors"
-
-
-def _save_models(models: dict, folder: Path, extra: dict) -> dict[str, str]:
-    """Write each trained refiner of ``models`` (with its fitted gate, end stage and calibrator) to
-    ``folder/<method>.safetensors`` (``:`` read as ``_``), ``extra``, the method's flags and torch's
-    random state in its metadata; :func:`~mapdiffusion.checkpoint.load_checkpoint` rebuilds it bit
-    for bit, so a later run can score a fit after training without training again, and
-    :func:`_resumed` goes on from it as the run that wrote it did. Returns method name → file name.
-
-    Trained on ``--data``'s scenes, the weights carry that data's licence: keep them beside it.
-    """
-    from mapdiffusion.checkpoint import save_checkpoint
-
-    folder.mkdir(parents=True, exist_ok=True)
-    saved = {}
-    rng = base64.b64encode(torch.get_rng_state().numpy().tobytes()).decode("ascii")
-    for method, model in models.items():
-        meta = {**extra, "method": asdict(method), "torch_rng_state": rng}
-        save_checkpoint(model, folder / _file_name(method), extra=meta)
-        saved[method.name] = _file_name(method)
-    return saved
-
-
-def _resumed(folder: Path, method: mm.LearnedMethod, keep: dict):
-    """The refiner of ``method`` that ``folder`` keeps (:func:`_save_models`), in eval mode, if its
-    method, bench config, ``t_trunc`` and training digest are this run's (``keep``); else None.
-
-    Loading it restores torch's random state as it was when the refiner was kept, so the refiners
-    trained after it start from the weights an uninterrupted run gives them.
-    """
-    from mapdiffusion.checkpoint import load_checkpoint, read_metadata
-
-    path = folder / _file_name(method)
-    if not path.exists():
-        return None
-    extra = read_metadata(path)["extra"]
-    want = json.loads(json.dumps({**keep, "method": asdict(method)}, default=float))
-    differ = [key for key in want if extra.get(key) != want[key]]
-    if differ:
-        log.warning("not resuming %s: its %s differ from this run's; training it again", path, differ)
-        return None
-    model = load_checkpoint(path).eval()
-    if "torch_rng_state" in extra:
-        state = np.frombuffer(base64.b64decode(extra["torch_rng_state"]), dtype=np.uint8)
-        torch.set_rng_state(torch.from_numpy(state.copy()))
-    else:
-        log.warning("%s keeps no random state: the refiners trained after it start from other weights", path)
-    log.info("resumed %s from %s", method.name, path)
-    return model
-
-
-def _training_digest(train: PatchSet, online: np.ndarray, joint: np.ndarray, fit_patches: PatchSet) -> str:
-    """SHA-256 of what a refiner is trained and fitted on: the training patches, their error draws
-    and the post-training fits' patches."""
-    digest = hashlib.sha256()
-    for array in (train.gt, train.mask, train.classes, train.agents, train.agent_mask, online, joint):
-        digest.update(np.ascontiguousarray(array).tobytes())
-    for array in (fit_patches.gt, fit_patches.mask, fit_patches.classes):
-        digest.update(np.ascontiguousarray(array).tobytes())
-    return digest.hexdigest()
 
 
 def _copy_fitted_gate(donor, model) -> None:

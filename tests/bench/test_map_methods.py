@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from mapdiffusion.bench import map_bench
+from mapdiffusion.bench import kept_models, map_bench
 from mapdiffusion.bench import map_methods as mm
 from mapdiffusion.bench.map_bench import METHODS, BenchConfig
 from mapdiffusion.bench.map_data import AGENT_DIM, HISTORY_STEPS, PatchSet
@@ -322,7 +322,7 @@ def test_bench_map_keeps_each_trained_refiner_and_it_loads_back_to_the_same_refi
     models = {m: mm.build_model(m, 5, 16, 1, smoothing=3.0) for m in (method, twin)}
     mm.fit_gate(models[method], mm.fit_sets(patches, num_draws=2, seed=0, ends=True))
     cfg = dataclasses.asdict(BenchConfig.quality())
-    saved = map_bench._save_models(models, tmp_path / "models", {"bench_config": cfg, "t_trunc": 5})
+    saved = kept_models.save_models(models, tmp_path / "models", {"bench_config": cfg, "t_trunc": 5})
     assert saved == {
         "t+gate+ends": "t+gate+ends.safetensors",
         twin.name: "t+gate+ends_regression.safetensors",
@@ -349,10 +349,10 @@ def test_a_resumed_run_loads_only_a_refiner_of_its_own_settings_and_goes_on_with
     keep = {"bench_config": dataclasses.asdict(BenchConfig.quality()), "t_trunc": 5, "training_digest": "abc"}
     torch.manual_seed(7)
     torch.rand(3)  # the run's state when the refiner is kept, not a fresh seed's
-    map_bench._save_models({method: model}, tmp_path / "models", keep)
+    kept_models.save_models({method: model}, tmp_path / "models", keep)
     after_keeping = torch.rand(4)
     torch.manual_seed(123)
-    loaded = map_bench._resumed(tmp_path / "models", method, keep)
+    loaded = kept_models.resumed(tmp_path / "models", method, keep)
     torch.testing.assert_close(torch.rand(4), after_keeping, rtol=0, atol=0)
     assert not loaded.training
     args = (patches, patches.gt + 0.3, patches.mask, patches.classes, "deterministic", 1)
@@ -368,7 +368,7 @@ def test_a_resumed_run_loads_only_a_refiner_of_its_own_settings_and_goes_on_with
         torch.manual_seed(5)
         fresh = torch.rand(2)
         torch.manual_seed(5)
-        assert map_bench._resumed(tmp_path / "models", other_method, other_keep) is None
+        assert kept_models.resumed(tmp_path / "models", other_method, other_keep) is None
         torch.testing.assert_close(torch.rand(2), fresh, rtol=0, atol=0)
     assert "training_digest" in caplog.text and "not resuming" in caplog.text
     # a refiner kept without a random state (before it was kept) loads, and says so
@@ -376,7 +376,7 @@ def test_a_resumed_run_loads_only_a_refiner_of_its_own_settings_and_goes_on_with
     extra = read_metadata(path)["extra"]
     del extra["torch_rng_state"]
     save_checkpoint(model, path, extra=extra)
-    assert map_bench._resumed(tmp_path / "models", method, keep) is not None
+    assert kept_models.resumed(tmp_path / "models", method, keep) is not None
     assert "keeps no random state" in caplog.text
 
 
@@ -418,18 +418,18 @@ def test_a_run_resumed_from_its_kept_refiners_scores_what_the_uninterrupted_run_
 def test_the_training_digest_follows_every_array_a_refiner_is_fitted_on():
     patches = _patches_with_agents()
     online, joint = patches.gt + 0.3, np.ones(patches.gt.shape[:3], bool)
-    digest = map_bench._training_digest(patches, online, joint, patches)
-    assert digest == map_bench._training_digest(patches, online.copy(), joint, patches)
+    digest = kept_models.training_digest(patches, online, joint, patches)
+    assert digest == kept_models.training_digest(patches, online.copy(), joint, patches)
     moved = dataclasses.replace(patches, agents=patches.agents + 1e-3)
     fewer = patches.subset(np.arange(len(patches) - 1))
     assert (
         len(
             {
                 digest,
-                map_bench._training_digest(moved, online, joint, patches),
-                map_bench._training_digest(patches, online + 1e-3, joint, patches),
-                map_bench._training_digest(patches, online, ~joint, patches),
-                map_bench._training_digest(patches, online, joint, fewer),
+                kept_models.training_digest(moved, online, joint, patches),
+                kept_models.training_digest(patches, online + 1e-3, joint, patches),
+                kept_models.training_digest(patches, online, ~joint, patches),
+                kept_models.training_digest(patches, online, joint, fewer),
             }
         )
         == 5
