@@ -417,7 +417,7 @@ def test_a_run_resumed_from_its_kept_refiners_scores_what_the_uninterrupted_run_
 
 def test_the_training_digest_follows_every_array_a_refiner_is_fitted_on():
     patches = _patches_with_agents()
-    online, joint = patches.gt + 0.3, np.ones(patches.gt.shape[:3], bool)
+    online, joint = patches.gt + 0.3, np.ones(patches.mask.shape, bool)  # joint: (B, N), as training_draws
     digest = kept_models.training_digest(patches, online, joint, patches)
     assert digest == kept_models.training_digest(patches, online.copy(), joint, patches)
     moved = dataclasses.replace(patches, agents=patches.agents + 1e-3)
